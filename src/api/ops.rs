@@ -1,0 +1,100 @@
+//! Operational endpoints: liveness, readiness (models loaded and warmed up),
+//! Prometheus metrics, latency stats and the list of loaded models.
+
+use std::sync::Arc;
+
+use axum::extract::State;
+use axum::http::header;
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use super::error::{ApiError, ErrorBody};
+use super::AppState;
+use crate::models::LoadedModel;
+use crate::telemetry::StatsSnapshot;
+
+/// Prometheus text exposition content type.
+const PROMETHEUS_CONTENT_TYPE: &str = "text/plain; version=0.0.4; charset=utf-8";
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct HealthBody {
+    /// `live` or `ready`.
+    pub status: String,
+    /// Models loaded and warmed up (readiness only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub models: Option<usize>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct ModelsBody {
+    #[schema(value_type = Vec<LoadedModel>)]
+    pub models: Vec<Arc<LoadedModel>>,
+}
+
+/// The process is up and serving HTTP.
+#[utoipa::path(get, path = "/health/live", tag = "ops", responses((status = 200, body = HealthBody)))]
+pub async fn live() -> Json<HealthBody> {
+    Json(HealthBody {
+        status: "live".to_string(),
+        models: None,
+    })
+}
+
+/// Every model is loaded and answered a warm-up inference.
+#[utoipa::path(get, path = "/health/ready", tag = "ops", responses(
+    (status = 200, body = HealthBody),
+    (status = 503, description = "models still loading", body = ErrorBody)))]
+pub async fn ready(State(state): State<Arc<AppState>>) -> Result<Json<HealthBody>, ApiError> {
+    let registry = state
+        .registry()
+        .ok_or_else(|| ApiError::not_ready("models are still loading"))?;
+    Ok(Json(HealthBody {
+        status: "ready".to_string(),
+        models: Some(registry.len()),
+    }))
+}
+
+/// Open Inference Protocol alias of `/health/live`.
+#[utoipa::path(get, path = "/v2/health/live", tag = "ops", responses((status = 200, body = HealthBody)))]
+pub async fn v2_live() -> Json<HealthBody> {
+    live().await
+}
+
+/// Open Inference Protocol alias of `/health/ready`.
+#[utoipa::path(get, path = "/v2/health/ready", tag = "ops", responses(
+    (status = 200, body = HealthBody),
+    (status = 503, description = "models still loading", body = ErrorBody)))]
+pub async fn v2_ready(state: State<Arc<AppState>>) -> Result<Json<HealthBody>, ApiError> {
+    ready(state).await
+}
+
+/// Prometheus metrics in the text exposition format.
+#[utoipa::path(get, path = "/metrics", tag = "ops", responses((status = 200, description = "Prometheus text", content_type = "text/plain")))]
+pub async fn metrics(State(state): State<Arc<AppState>>) -> Response {
+    (
+        [(header::CONTENT_TYPE, PROMETHEUS_CONTENT_TYPE)],
+        state.telemetry.metrics.render(),
+    )
+        .into_response()
+}
+
+/// Latency percentiles per route and stage, over the last 60 s and the last 1000 samples.
+#[utoipa::path(get, path = "/v1/stats", tag = "ops", responses((status = 200, body = StatsSnapshot)))]
+pub async fn stats(State(state): State<Arc<AppState>>) -> Json<StatsSnapshot> {
+    Json(state.telemetry.stats.snapshot())
+}
+
+/// The loaded models with their metadata and signatures.
+#[utoipa::path(get, path = "/v1/models", tag = "ops", responses(
+    (status = 200, body = ModelsBody),
+    (status = 503, description = "models still loading", body = ErrorBody)))]
+pub async fn models(State(state): State<Arc<AppState>>) -> Result<Json<ModelsBody>, ApiError> {
+    let registry = state
+        .registry()
+        .ok_or_else(|| ApiError::not_ready("models are still loading"))?;
+    Ok(Json(ModelsBody {
+        models: registry.models().cloned().collect(),
+    }))
+}

@@ -1,0 +1,80 @@
+//! Server configuration: every setting is a command-line flag with an
+//! environment-variable twin (`UPOSE3D_*`), documented in the README.
+
+use std::net::IpAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::Args;
+
+use crate::telemetry::LogFormat;
+
+/// Default request body limit: 64 MiB, room for a few frames of 4 full-HD JPEGs.
+pub const DEFAULT_MAX_BODY_BYTES: usize = 64 * 1024 * 1024;
+
+#[derive(Debug, Clone, Args)]
+pub struct ServeConfig {
+    /// Address to bind.
+    #[arg(long, env = "UPOSE3D_HOST", default_value = "127.0.0.1")]
+    pub host: IpAddr,
+    /// Port to bind (0 picks a free port and logs it).
+    #[arg(long, env = "UPOSE3D_PORT", default_value_t = 8080)]
+    pub port: u16,
+    /// Directory of ONNX models (every `*.onnx` is loaded).
+    #[arg(long, env = "UPOSE3D_MODELS", default_value = "models")]
+    pub models: PathBuf,
+    /// Directory where registered rigs are stored.
+    #[arg(long, env = "UPOSE3D_DATA_DIR", default_value = "data")]
+    pub data_dir: PathBuf,
+    /// Path of libonnxruntime.so.1.31.1 (else ORT_DYLIB_PATH, else third_party/onnxruntime).
+    #[arg(long, env = "UPOSE3D_ORT_LIB")]
+    pub ort_lib: Option<PathBuf>,
+    /// Intra-op threads per ONNX Runtime session.
+    #[arg(long, env = "UPOSE3D_INTRA_THREADS", default_value_t = 1)]
+    pub intra_threads: usize,
+    /// ONNX Runtime sessions per model.
+    #[arg(long, env = "UPOSE3D_POOL_SIZE", default_value_t = 2)]
+    pub pool_size: usize,
+    /// Largest accepted request body, in bytes.
+    #[arg(long, env = "UPOSE3D_MAX_BODY_BYTES", default_value_t = DEFAULT_MAX_BODY_BYTES)]
+    pub max_body_bytes: usize,
+    /// Requests served at once on the /v1 API; more are answered 429 at once.
+    #[arg(long, env = "UPOSE3D_MAX_CONCURRENT", default_value_t = 16)]
+    pub max_concurrent: usize,
+    /// Per-request time limit in seconds (408 past it).
+    #[arg(long, env = "UPOSE3D_REQUEST_TIMEOUT_S", default_value_t = 30.0)]
+    pub request_timeout_s: f64,
+    /// Allowed CORS origins, comma-separated; `*` allows any; empty disables CORS.
+    #[arg(
+        long,
+        env = "UPOSE3D_CORS_ORIGINS",
+        value_delimiter = ',',
+        default_value = ""
+    )]
+    pub cors_origins: Vec<String>,
+    /// Log format.
+    #[arg(long, env = "UPOSE3D_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+    /// Seconds to wait for in-flight requests after SIGTERM / SIGINT.
+    #[arg(long, env = "UPOSE3D_SHUTDOWN_GRACE_S", default_value_t = 30.0)]
+    pub shutdown_grace_s: f64,
+}
+
+impl ServeConfig {
+    pub fn request_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.request_timeout_s.max(0.001))
+    }
+
+    pub fn shutdown_grace(&self) -> Duration {
+        Duration::from_secs_f64(self.shutdown_grace_s.max(0.0))
+    }
+
+    /// CORS origins without empty entries.
+    pub fn cors_origins(&self) -> Vec<String> {
+        self.cors_origins
+            .iter()
+            .map(|o| o.trim().to_string())
+            .filter(|o| !o.is_empty())
+            .collect()
+    }
+}

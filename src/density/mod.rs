@@ -1,0 +1,35 @@
+//! Densities of one 2D keypoint, the likelihood terms of the 3D solve
+//! (docs/flow.md): RLE (a Laplace residual base times a RealNVP flow, Li et al.
+//! ICCV 2021), and plain Gaussian and Laplace densities for sources that give only
+//! sigma. Every density is evaluated as `−log P(x)` with its gradient in `x` and a
+//! positive semi-definite curvature (a Gauss-Newton / IRLS approximation of the
+//! Hessian) for the solver and the covariance.
+
+mod flow;
+mod residual;
+mod table;
+
+pub use flow::{FlowLayer, Linear, RealNvp, FLOW_FORMAT};
+pub use residual::{
+    KeypointDensity, NegLogDensity, ResidualModel, LAPLACE_SMOOTHING, RLE_LAPLACE_SCALE,
+};
+pub use table::{FlowTable, TableSpec};
+
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum DensityError {
+    #[error("flow file {path}: {message}")]
+    Read { path: String, message: String },
+    #[error("flow: {field}: {message}")]
+    Invalid { field: String, message: String },
+}
+
+impl DensityError {
+    pub(crate) fn invalid(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self::Invalid {
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+}

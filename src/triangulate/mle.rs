@@ -1,0 +1,474 @@
+//! Maximum-likelihood triangulation of one joint (UPose3D Eq. 1): minimize
+//! `Σ −log P(π_i(U))` over the 3D point `U`, summing views and branches — the image
+//! branch at the full distorted projection, the compiler branch at the undistorted
+//! projection. Initialized by the weighted DLT, refined by argmin's L-BFGS (default)
+//! or a damped Newton method on the analytic Gauss-Newton curvature; reports `U`, its
+//! covariance (inverse curvature at the optimum), reprojection errors, and which
+//! views the solution discounted.
+
+use argmin::core::{
+    CostFunction, Error as ArgminError, Executor, Gradient, IterState, Problem, Solver, State,
+    TerminationReason, TerminationStatus, KV,
+};
+use argmin::solver::linesearch::MoreThuenteLineSearch;
+use argmin::solver::quasinewton::LBFGS;
+use nalgebra::{Matrix2x3, Matrix3, Vector2, Vector3};
+
+use super::{JointEstimate, TriangulateError};
+use crate::camera::Camera;
+use crate::density::KeypointDensity;
+
+/// Default step tolerance, in millimetres (scaled to the rig's units).
+pub const DEFAULT_TOLERANCE_MM: f64 = 1e-3;
+/// Default iteration cap.
+pub const DEFAULT_MAX_ITERATIONS: u64 = 50;
+/// L-BFGS history length.
+const LBFGS_MEMORY: usize = 5;
+/// A view is discounted when its normalized residual exceeds this many scale units
+/// on either axis: far in the tail, where its curvature weight has decayed.
+pub const DISCOUNT_RESIDUAL: f64 = 4.0;
+/// Levenberg-Marquardt damping of the Newton variant, relative to the curvature's diagonal.
+const NEWTON_DAMPING: f64 = 1e-6;
+/// Backtracking halvings per Newton step.
+const NEWTON_BACKTRACKS: usize = 20;
+
+/// Which projection a density is evaluated at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Branch {
+    /// The 2D estimator's keypoint, in raw (distorted) pixels.
+    Image,
+    /// The compiler's keypoint, in undistorted pixels.
+    Compiler,
+}
+
+/// One likelihood term: a keypoint density of one view and branch.
+#[derive(Clone)]
+pub struct MleObservation {
+    pub view: usize,
+    pub branch: Branch,
+    pub density: KeypointDensity,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Solver3d {
+    /// argmin's L-BFGS with a Moré-Thuente line search.
+    #[default]
+    Lbfgs,
+    /// Damped Newton on the Gauss-Newton curvature, with backtracking.
+    Newton,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MleParams {
+    /// Stop when the step `|ΔU|` falls below this (rig units).
+    pub tolerance: f64,
+    pub max_iterations: u64,
+    pub solver: Solver3d,
+}
+
+impl MleParams {
+    /// The defaults with the tolerance converted from millimetres to `units`
+    /// (`mm`, `cm`, `m`; anything else is taken as millimetres).
+    pub fn for_units(units: &str) -> Self {
+        let per_mm = match units {
+            "m" => 1e-3,
+            "cm" => 1e-1,
+            _ => 1.0,
+        };
+        Self {
+            tolerance: DEFAULT_TOLERANCE_MM * per_mm,
+            ..Self::default()
+        }
+    }
+}
+
+impl Default for MleParams {
+    fn default() -> Self {
+        Self {
+            tolerance: DEFAULT_TOLERANCE_MM,
+            max_iterations: DEFAULT_MAX_ITERATIONS,
+            solver: Solver3d::Lbfgs,
+        }
+    }
+}
+
+/// The maximum-likelihood estimate of one joint.
+#[derive(Debug, Clone)]
+pub struct MleEstimate {
+    pub estimate: JointEstimate,
+    /// Inverse of the curvature at the optimum; `None` when that is not positive definite.
+    pub covariance: Option<Matrix3<f64>>,
+    /// Views whose every term lies beyond [`DISCOUNT_RESIDUAL`] at the optimum.
+    pub views_discounted: Vec<usize>,
+    pub iterations: u64,
+    pub converged: bool,
+}
+
+/// Objective value, gradient, solver curvature and information at a point.
+struct Evaluation {
+    value: f64,
+    gradient: Vector3<f64>,
+    curvature: Matrix3<f64>,
+    information: Matrix3<f64>,
+}
+
+/// The negative log-likelihood of one joint over its observations.
+pub struct JointLikelihood<'a> {
+    pub cameras: &'a [Camera],
+    pub observations: &'a [MleObservation],
+}
+
+impl JointLikelihood<'_> {
+    fn project(
+        &self,
+        observation: &MleObservation,
+        point: &Vector3<f64>,
+    ) -> Option<(Vector2<f64>, Matrix2x3<f64>)> {
+        let camera = self.cameras.get(observation.view)?;
+        match observation.branch {
+            Branch::Image => camera.project_with_jacobian(point).ok(),
+            Branch::Compiler => camera.project_undistorted_with_jacobian(point).ok(),
+        }
+    }
+
+    /// `None` when the point does not project into some view (behind it): such a point
+    /// is outside the domain of the likelihood.
+    fn evaluate(&self, point: &Vector3<f64>) -> Option<Evaluation> {
+        let mut total = Evaluation {
+            value: 0.0,
+            gradient: Vector3::zeros(),
+            curvature: Matrix3::zeros(),
+            information: Matrix3::zeros(),
+        };
+        for observation in self.observations {
+            let (pixel, jacobian) = self.project(observation, point)?;
+            let term = observation.density.evaluate(&pixel);
+            total.value += term.value;
+            total.gradient += jacobian.transpose() * term.gradient;
+            total.curvature += jacobian.transpose() * term.curvature * jacobian;
+            total.information += jacobian.transpose() * term.information * jacobian;
+        }
+        Some(total)
+    }
+
+    fn value(&self, point: &Vector3<f64>) -> f64 {
+        self.evaluate(point).map_or(f64::INFINITY, |e| e.value)
+    }
+}
+
+impl CostFunction for JointLikelihood<'_> {
+    type Param = Vector3<f64>;
+    type Output = f64;
+
+    fn cost(&self, point: &Self::Param) -> Result<Self::Output, ArgminError> {
+        Ok(self.value(point))
+    }
+}
+
+impl Gradient for JointLikelihood<'_> {
+    type Param = Vector3<f64>;
+    type Gradient = Vector3<f64>;
+
+    fn gradient(&self, point: &Self::Param) -> Result<Self::Gradient, ArgminError> {
+        // Outside the domain the cost is +inf; a zero gradient keeps the line search
+        // from stepping further out.
+        Ok(self
+            .evaluate(point)
+            .map_or_else(Vector3::zeros, |e| e.gradient))
+    }
+}
+
+/// Stops a solver when the parameter step falls below a tolerance.
+struct StepTolerance<S> {
+    inner: S,
+    tolerance: f64,
+}
+
+type LikelihoodState = IterState<Vector3<f64>, Vector3<f64>, (), (), (), f64>;
+
+impl<'a, S> Solver<JointLikelihood<'a>, LikelihoodState> for StepTolerance<S>
+where
+    S: Solver<JointLikelihood<'a>, LikelihoodState>,
+{
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+
+    fn init(
+        &mut self,
+        problem: &mut Problem<JointLikelihood<'a>>,
+        state: LikelihoodState,
+    ) -> Result<(LikelihoodState, Option<KV>), ArgminError> {
+        self.inner.init(problem, state)
+    }
+
+    fn next_iter(
+        &mut self,
+        problem: &mut Problem<JointLikelihood<'a>>,
+        state: LikelihoodState,
+    ) -> Result<(LikelihoodState, Option<KV>), ArgminError> {
+        self.inner.next_iter(problem, state)
+    }
+
+    fn terminate(&mut self, state: &LikelihoodState) -> TerminationStatus {
+        if let (Some(now), Some(before)) = (state.get_param(), state.get_prev_param()) {
+            if (now - before).norm() < self.tolerance {
+                return TerminationStatus::Terminated(TerminationReason::SolverConverged);
+            }
+        }
+        self.inner.terminate(state)
+    }
+}
+
+fn solve_lbfgs(
+    problem: JointLikelihood<'_>,
+    init: Vector3<f64>,
+    params: &MleParams,
+) -> Option<(Vector3<f64>, u64, bool)> {
+    let linesearch = MoreThuenteLineSearch::new();
+    let lbfgs = LBFGS::new(linesearch, LBFGS_MEMORY)
+        .with_tolerance_grad(f64::EPSILON)
+        .ok()?;
+    let solver = StepTolerance {
+        inner: lbfgs,
+        tolerance: params.tolerance,
+    };
+    let result = Executor::new(problem, solver)
+        .configure(|state| state.param(init).max_iters(params.max_iterations))
+        .run()
+        .ok()?;
+    let state = result.state();
+    let converged = matches!(
+        state.get_termination_reason(),
+        Some(TerminationReason::SolverConverged)
+    );
+    let best = state
+        .get_best_param()
+        .copied()
+        .or_else(|| state.get_param().copied())?;
+    Some((best, state.get_iter(), converged))
+}
+
+fn solve_newton(
+    problem: &JointLikelihood<'_>,
+    init: Vector3<f64>,
+    params: &MleParams,
+) -> Option<(Vector3<f64>, u64, bool)> {
+    let mut point = init;
+    let mut current = problem.evaluate(&point)?;
+    for iteration in 1..=params.max_iterations {
+        let damping = Matrix3::from_diagonal(&current.curvature.diagonal()) * NEWTON_DAMPING;
+        let step = (current.curvature + damping)
+            .cholesky()?
+            .solve(&(-current.gradient));
+        let mut scale = 1.0;
+        let mut accepted = None;
+        for _ in 0..NEWTON_BACKTRACKS {
+            let candidate = point + step * scale;
+            if let Some(evaluation) = problem.evaluate(&candidate) {
+                if evaluation.value <= current.value {
+                    accepted = Some((candidate, evaluation));
+                    break;
+                }
+            }
+            scale *= 0.5;
+        }
+        let Some((next, evaluation)) = accepted else {
+            return Some((point, iteration, true));
+        };
+        let moved = (next - point).norm();
+        point = next;
+        current = evaluation;
+        if moved < params.tolerance {
+            return Some((point, iteration, true));
+        }
+    }
+    Some((point, params.max_iterations, false))
+}
+
+/// Refines `init` (the weighted DLT) to the maximum-likelihood point.
+pub fn solve_joint(
+    cameras: &[Camera],
+    observations: &[MleObservation],
+    init: Vector3<f64>,
+    params: &MleParams,
+) -> Result<MleEstimate, TriangulateError> {
+    let problem = JointLikelihood {
+        cameras,
+        observations,
+    };
+    let start = problem
+        .evaluate(&init)
+        .ok_or(TriangulateError::BehindCamera {
+            view: observations.first().map_or(0, |o| o.view),
+        })?;
+    let solved = match params.solver {
+        Solver3d::Lbfgs => solve_lbfgs(
+            JointLikelihood {
+                cameras,
+                observations,
+            },
+            init,
+            params,
+        ),
+        Solver3d::Newton => solve_newton(&problem, init, params),
+    };
+    let (mut point, iterations, converged) = solved.unwrap_or((init, 0, false));
+    let mut at_optimum = problem.evaluate(&point);
+    if at_optimum.as_ref().is_none_or(|e| e.value > start.value) {
+        point = init;
+        at_optimum = Some(start);
+    }
+    let covariance = at_optimum.and_then(|e| covariance_of(&e.information));
+    Ok(MleEstimate {
+        estimate: estimate_of(cameras, observations, point),
+        covariance,
+        views_discounted: discounted_views(&problem, &point),
+        iterations,
+        converged,
+    })
+}
+
+/// The inverse curvature, when it is symmetric positive definite.
+fn covariance_of(curvature: &Matrix3<f64>) -> Option<Matrix3<f64>> {
+    let symmetric = 0.5 * (curvature + curvature.transpose());
+    let inverse = symmetric.cholesky()?.inverse();
+    inverse.iter().all(|v| v.is_finite()).then_some(inverse)
+}
+
+/// Views all of whose terms lie beyond [`DISCOUNT_RESIDUAL`].
+fn discounted_views(problem: &JointLikelihood<'_>, point: &Vector3<f64>) -> Vec<usize> {
+    let mut views: Vec<usize> = problem.observations.iter().map(|o| o.view).collect();
+    views.sort_unstable();
+    views.dedup();
+    views
+        .into_iter()
+        .filter(|&view| {
+            problem
+                .observations
+                .iter()
+                .filter(|o| o.view == view)
+                .all(|o| {
+                    problem.project(o, point).is_none_or(|(pixel, _)| {
+                        o.density.residual(&pixel).amax() > DISCOUNT_RESIDUAL
+                    })
+                })
+        })
+        .collect()
+}
+
+/// Reprojection errors (raw pixels, image branch) and the views the estimate rests on.
+fn estimate_of(
+    cameras: &[Camera],
+    observations: &[MleObservation],
+    point: Vector3<f64>,
+) -> JointEstimate {
+    let mut reprojection_error_px = vec![None; cameras.len()];
+    for o in observations.iter().filter(|o| o.branch == Branch::Image) {
+        if let (Some(slot), Some(camera)) =
+            (reprojection_error_px.get_mut(o.view), cameras.get(o.view))
+        {
+            *slot = camera
+                .project(&point)
+                .ok()
+                .map(|p| (p - o.density.mu).norm());
+        }
+    }
+    let mut views_used: Vec<usize> = observations.iter().map(|o| o.view).collect();
+    views_used.sort_unstable();
+    views_used.dedup();
+    let used: Vec<f64> = views_used
+        .iter()
+        .filter_map(|&v| reprojection_error_px.get(v).copied().flatten())
+        .collect();
+    let mean_reprojection_error_px = if used.is_empty() {
+        f64::NAN
+    } else {
+        used.iter().sum::<f64>() / used.len() as f64
+    };
+    JointEstimate {
+        point_in_world: point,
+        reprojection_error_px,
+        views_used,
+        mean_reprojection_error_px,
+    }
+}
+
+/// Sigma (pixels) given to a keypoint that has only a detection score: `SCORE_SIGMA_PX
+/// / score`, the score floored at [`MIN_SCORE_FOR_SIGMA`] (so at most 60 px).
+pub const SCORE_SIGMA_PX: f64 = 3.0;
+/// Floor of the score in the score → sigma mapping.
+pub const MIN_SCORE_FOR_SIGMA: f64 = 0.05;
+/// Sigma (pixels) of a keypoint that has neither sigma nor score.
+pub const DEFAULT_SIGMA_PX: f64 = 5.0;
+
+/// The documented score → sigma mapping.
+pub fn sigma_from_score(score: f64) -> f64 {
+    SCORE_SIGMA_PX / score.max(MIN_SCORE_FOR_SIGMA)
+}
+
+/// One view of one frame for the image-branch MLE: keypoints (raw pixels) and their
+/// per-axis sigma (pixels), per joint.
+#[derive(Clone, Debug, Default)]
+pub struct ViewKeypoints {
+    pub keypoints: Vec<Option<[f64; 2]>>,
+    pub sigma: Vec<[f64; 2]>,
+}
+
+/// Image-branch MLE of every joint of every frame, parallel over frames × joints:
+/// DLT (weights `1 / sigma`) to start, then [`solve_joint`]. `None` where a joint has
+/// fewer than `min_views` valid views or no estimate.
+pub fn mle_clip(
+    cameras: &[Camera],
+    frames: &[Vec<ViewKeypoints>],
+    model: &crate::density::ResidualModel,
+    min_views: usize,
+    params: &MleParams,
+) -> Vec<Vec<Option<MleEstimate>>> {
+    use rayon::prelude::*;
+    let joints = frames
+        .first()
+        .and_then(|f| f.first())
+        .map_or(0, |v| v.keypoints.len());
+    let solve = |frame: &[ViewKeypoints], joint: usize| -> Option<MleEstimate> {
+        let mut init_observations = Vec::with_capacity(frame.len());
+        let mut terms = Vec::with_capacity(frame.len());
+        for (view, keypoints) in frame.iter().enumerate() {
+            let (Some(Some(pixel)), Some(sigma), Some(camera)) = (
+                keypoints.keypoints.get(joint),
+                keypoints.sigma.get(joint),
+                cameras.get(view),
+            ) else {
+                continue;
+            };
+            let pixel = Vector2::from(*pixel);
+            if !camera.contains_pixel(&pixel) {
+                continue;
+            }
+            let density = KeypointDensity::new(pixel, Vector2::from(*sigma), model.clone())?;
+            let weight = super::weight_from_sigma(*sigma)?;
+            init_observations
+                .push(super::Observation::from_raw_pixel(camera, view, pixel, weight).ok()?);
+            terms.push(MleObservation {
+                view,
+                branch: Branch::Image,
+                density,
+            });
+        }
+        if terms.len() < min_views.max(super::MIN_VIEWS) {
+            return None;
+        }
+        let init =
+            super::triangulate_dlt(cameras, &init_observations, &super::DltParams::default())
+                .ok()?;
+        solve_joint(cameras, &terms, init, params).ok()
+    };
+    let flat: Vec<Option<MleEstimate>> = (0..frames.len() * joints)
+        .into_par_iter()
+        .map(|task| solve(&frames[task / joints.max(1)], task % joints.max(1)))
+        .collect();
+    flat.chunks(joints.max(1))
+        .map(<[Option<MleEstimate>]>::to_vec)
+        .take(frames.len())
+        .collect()
+}

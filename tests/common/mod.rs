@@ -1,0 +1,215 @@
+//! Shared harness of the HTTP tests: starts the real `upose3d serve` binary on
+//! 127.0.0.1 with an ephemeral port and stops it when dropped.
+
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+/// How long a test waits for the server to report its address.
+pub const START_TIMEOUT: Duration = Duration::from_secs(60);
+const LISTEN_MARKER: &str = "listening on http://";
+
+pub fn repo_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+pub fn fixture_models() -> PathBuf {
+    repo_root().join("tests/fixtures/models")
+}
+
+pub struct Server {
+    pub child: Child,
+    pub base: String,
+    pub data_dir: tempfile::TempDir,
+    pub log: mpsc::Receiver<String>,
+}
+
+/// Extra arguments and environment for one server start.
+#[derive(Default, Clone)]
+pub struct ServerOptions {
+    pub args: Vec<String>,
+    pub models: Option<PathBuf>,
+    pub env: Vec<(String, String)>,
+}
+
+impl ServerOptions {
+    pub fn arg(mut self, flag: &str, value: &str) -> Self {
+        self.args.push(flag.to_string());
+        self.args.push(value.to_string());
+        self
+    }
+}
+
+pub fn command(models: &Path, data_dir: &Path) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_upose3d"));
+    cmd.current_dir(repo_root())
+        .arg("serve")
+        .args([
+            "--host",
+            "127.0.0.1",
+            "--port",
+            "0",
+            "--pool-size",
+            "1",
+            "--log-format",
+            "text",
+        ])
+        .arg("--models")
+        .arg(models)
+        .arg("--data-dir")
+        .arg(data_dir)
+        .env("RUST_LOG", "info")
+        .env("NO_COLOR", "1")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    cmd
+}
+
+impl Server {
+    pub fn start() -> Self {
+        Self::start_with(ServerOptions::default())
+    }
+
+    pub fn start_with(options: ServerOptions) -> Self {
+        let data_dir = tempfile::tempdir().expect("temp dir");
+        let models = options.models.clone().unwrap_or_else(fixture_models);
+        let mut cmd = command(&models, data_dir.path());
+        cmd.args(&options.args);
+        for (k, v) in &options.env {
+            cmd.env(k, v);
+        }
+        let mut child = cmd.spawn().expect("spawn upose3d");
+        let (tx, log) = mpsc::channel::<String>();
+        for stream in [
+            child
+                .stdout
+                .take()
+                .map(|s| Box::new(s) as Box<dyn std::io::Read + Send>),
+            child
+                .stderr
+                .take()
+                .map(|s| Box::new(s) as Box<dyn std::io::Read + Send>),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            let tx = tx.clone();
+            std::thread::spawn(move || {
+                for line in BufReader::new(stream).lines().map_while(Result::ok) {
+                    let _ = tx.send(line);
+                }
+            });
+        }
+        let deadline = Instant::now() + START_TIMEOUT;
+        let mut seen = Vec::new();
+        let base = loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match log.recv_timeout(left) {
+                Ok(line) => {
+                    if let Some(pos) = line.find(LISTEN_MARKER) {
+                        let addr: String = line[pos + LISTEN_MARKER.len()..]
+                            .chars()
+                            .take_while(|c| !c.is_whitespace())
+                            .collect();
+                        break format!("http://{addr}");
+                    }
+                    seen.push(line);
+                }
+                Err(_) => {
+                    let _ = child.kill();
+                    panic!("server did not start; log:\n{}", seen.join("\n"));
+                }
+            }
+        };
+        Self {
+            child,
+            base,
+            data_dir,
+            log,
+        }
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{}", self.base, path)
+    }
+
+    /// Polls `/health/ready` until it answers 200.
+    pub async fn wait_ready(&self) -> Duration {
+        let started = Instant::now();
+        let client = reqwest::Client::new();
+        loop {
+            if let Ok(r) = client.get(self.url("/health/ready")).send().await {
+                if r.status() == 200 {
+                    return started.elapsed();
+                }
+            }
+            assert!(
+                started.elapsed() < START_TIMEOUT,
+                "server not ready within {START_TIMEOUT:?}"
+            );
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
+    pub fn signal(&self, signal: &str) {
+        let status = Command::new("kill")
+            .args([&format!("-{signal}"), &self.child.id().to_string()])
+            .status();
+        assert!(
+            status.map(|s| s.success()).unwrap_or(false),
+            "kill -{signal} failed"
+        );
+    }
+
+    /// Waits for the process to exit on its own.
+    pub fn wait_exit(&mut self, timeout: Duration) -> ExitStatus {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Ok(Some(status)) = self.child.try_wait() {
+                return status;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "server did not exit within {timeout:?}"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Every log line received so far.
+    pub fn drain_log(&self) -> Vec<String> {
+        self.log.try_iter().collect()
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Runs the binary to completion (for start-up failures) and returns status and output.
+pub fn run_to_exit(
+    models: &Path,
+    extra_env: &[(&str, &str)],
+    extra_args: &[&str],
+) -> (ExitStatus, String) {
+    let data_dir = tempfile::tempdir().expect("temp dir");
+    let mut cmd = command(models, data_dir.path());
+    cmd.args(extra_args);
+    for (k, v) in extra_env {
+        cmd.env(k, v);
+    }
+    let output = cmd.output().expect("run upose3d");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    (output.status, text)
+}

@@ -1,0 +1,425 @@
+//! `/v1/triangulate` and `/v1/rigs` through the real server: exact recovery on a
+//! synthetic rig, the error model (400, 413, 422 with field paths, 429), and a
+//! request in flight surviving SIGTERM.
+
+mod common;
+
+use std::time::Duration;
+
+use common::{Server, ServerOptions};
+use serde_json::{json, Value};
+use upose3d::camera::{Camera, CameraSpec};
+
+/// Three cameras on a circle of radius 4 m around the origin, looking at it, in mm.
+fn ring_cameras(count: usize) -> Vec<Value> {
+    (0..count)
+        .map(|i| {
+            let yaw = i as f64 * std::f64::consts::TAU / count as f64;
+            // Camera looks along -z of the world rotated by yaw about y.
+            json!({
+                "name": format!("cam{i:02}"), "width": 1920, "height": 1080,
+                "K": [[1100.0, 0.5, 960.0], [0.0, 1100.0, 540.0], [0.0, 0.0, 1.0]],
+                "distortion": {"model": "opencv", "coefficients": [-0.1, 0.02, 0.001, -0.001, 0.0]},
+                "rvec": [0.0, yaw, 0.0],
+                "t": [0.0, 0.0, 4000.0],
+                "units": "mm"
+            })
+        })
+        .collect()
+}
+
+const POINTS_MM: [[f64; 3]; 3] = [
+    [0.0, 0.0, 0.0],
+    [150.0, -300.0, 80.0],
+    [-200.0, 400.0, -120.0],
+];
+
+fn views_of(cameras: &[Value], points: &[[f64; 3]]) -> Vec<Value> {
+    cameras
+        .iter()
+        .map(|spec| {
+            let camera =
+                Camera::from_spec(&serde_json::from_value::<CameraSpec>(spec.clone()).unwrap())
+                    .unwrap();
+            let keypoints: Vec<Value> = points
+                .iter()
+                .map(|p| {
+                    let pixel = camera.project(&nalgebra::Vector3::from(*p)).unwrap();
+                    json!([pixel.x, pixel.y])
+                })
+                .collect();
+            json!({"camera": spec["name"], "keypoints": keypoints})
+        })
+        .collect()
+}
+
+fn request(method: &str) -> Value {
+    let cameras = ring_cameras(3);
+    let views = views_of(&cameras, &POINTS_MM);
+    json!({"cameras": cameras, "joints": ["pelvis", "left_wrist", "head"],
+           "frames": [{"views": views}], "options": {"method": method}})
+}
+
+async fn post(server: &Server, body: &Value) -> (u16, Value) {
+    let r = reqwest::Client::new()
+        .post(server.url("/v1/triangulate"))
+        .json(body)
+        .send()
+        .await
+        .unwrap();
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
+}
+
+fn assert_points_recovered(body: &Value) {
+    assert_points_within(body, 1e-6);
+}
+
+fn assert_points_within(body: &Value, tolerance_mm: f64) {
+    for (k, expected) in POINTS_MM.iter().enumerate() {
+        let got = &body["frames"][0]["keypoints3d"][k];
+        for axis in 0..3 {
+            let error = (got[axis].as_f64().unwrap() - expected[axis]).abs();
+            assert!(
+                error < tolerance_mm,
+                "joint {k} axis {axis}: {got} vs {expected:?}"
+            );
+        }
+        assert_eq!(
+            body["frames"][0]["views_used"][k].as_array().unwrap().len(),
+            3
+        );
+    }
+}
+
+#[tokio::test]
+async fn dlt_and_ransac_recover_exact_points_through_distortion() {
+    let server = Server::start();
+    for method in ["dlt", "ransac"] {
+        let (status, body) = post(&server, &request(method)).await;
+        assert_eq!(status, 200, "{body}");
+        assert_eq!(body["method"], method);
+        assert_eq!(body["units"], "mm");
+        assert_points_recovered(&body);
+        assert!(body["timing_ms"]["total"].as_f64().unwrap() >= 0.0);
+    }
+}
+
+#[tokio::test]
+async fn mle_recovers_exact_points_with_a_covariance_and_discounts_an_outlier_view() {
+    let server = Server::start();
+    let (status, body) = post(&server, &request("mle")).await;
+    assert_eq!(status, 200, "{body}");
+    assert_points_within(&body, 1e-3);
+    for k in 0..3 {
+        let c = body["frames"][0]["covariance"][k]
+            .as_array()
+            .expect("a covariance");
+        assert_eq!(c.len(), 6);
+        assert!(
+            c[0].as_f64().unwrap() > 0.0
+                && c[3].as_f64().unwrap() > 0.0
+                && c[5].as_f64().unwrap() > 0.0
+        );
+    }
+    let mut cameras = ring_cameras(4);
+    cameras.truncate(4);
+    let mut views = views_of(&cameras, &POINTS_MM);
+    views[2]["keypoints"][1] = json!([
+        views[2]["keypoints"][1][0].as_f64().unwrap() + 80.0,
+        views[2]["keypoints"][1][1].as_f64().unwrap() - 60.0
+    ]);
+    for view in views.iter_mut() {
+        view["sigma"] = json!([[2.0, 2.0], [2.0, 2.0], [2.0, 2.0]]);
+    }
+    let body = json!({"cameras": cameras, "joints": ["pelvis", "left_wrist", "head"],
+                      "frames": [{"views": views}], "options": {"method": "mle"}});
+    let (status, out) = post(&server, &body).await;
+    assert_eq!(status, 200, "{out}");
+    assert_eq!(
+        out["frames"][0]["views_discounted"][1],
+        json!(["cam02"]),
+        "{out}"
+    );
+    let wrist = &out["frames"][0]["keypoints3d"][1];
+    let error: f64 = (0..3)
+        .map(|a| (wrist[a].as_f64().unwrap() - POINTS_MM[1][a]).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    assert!(
+        error < 5.0,
+        "the outlier view must not drag the wrist: {error} mm"
+    );
+}
+
+#[tokio::test]
+async fn a_joint_seen_by_one_view_is_null() {
+    let server = Server::start();
+    let mut body = request("dlt");
+    for v in 1..3 {
+        body["frames"][0]["views"][v]["keypoints"][1] = Value::Null;
+    }
+    let (status, out) = post(&server, &body).await;
+    assert_eq!(status, 200, "{out}");
+    assert!(out["frames"][0]["keypoints3d"][1].is_null());
+    assert!(out["frames"][0]["keypoints3d"][0].is_array());
+}
+
+#[tokio::test]
+async fn malformed_json_is_400_with_a_json_error() {
+    let server = Server::start();
+    let r = reqwest::Client::new()
+        .post(server.url("/v1/triangulate"))
+        .header("content-type", "application/json")
+        .body(r#"{"cameras": [ {"name": "#)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "malformed_json");
+}
+
+#[tokio::test]
+async fn semantic_errors_are_422_naming_the_field() {
+    let server = Server::start();
+    let cases: Vec<(Box<dyn Fn(&mut Value)>, &str)> = vec![
+        (
+            Box::new(|b| b["frames"][0]["views"][1]["camera"] = json!("cam99")),
+            "frames[0].views[1].camera",
+        ),
+        (
+            Box::new(|b| b["frames"][0]["views"][2]["camera"] = json!("cam00")),
+            "frames[0].views[2].camera",
+        ),
+        (
+            Box::new(|b| b["frames"][0]["views"][0]["keypoints"] = json!([[1.0, 2.0]])),
+            "frames[0].views[0].keypoints",
+        ),
+        (
+            Box::new(|b| {
+                b["frames"][0]["views"][0]["sigma"] = json!([[1.0, 1.0], [0.0, 1.0], null])
+            }),
+            "frames[0].views[0].sigma[1]",
+        ),
+        (
+            Box::new(|b| b["frames"][0]["views"][0]["scores"] = json!([1.5, null, null])),
+            "frames[0].views[0].scores[0]",
+        ),
+        (
+            Box::new(|b| {
+                let c = b["cameras"][0].clone();
+                b["cameras"] = json!([c]);
+            }),
+            "cameras",
+        ),
+        (
+            Box::new(|b| b["cameras"][1]["name"] = json!("cam00")),
+            "cameras[1].name",
+        ),
+        (
+            Box::new(|b| b["cameras"][2]["K"][1][1] = json!(-5.0)),
+            "cameras[2].K",
+        ),
+        (
+            Box::new(|b| b["joints"] = json!(["a", "a", "b"])),
+            "joints[1]",
+        ),
+        (Box::new(|b| b["frames"] = json!([])), "frames"),
+        (
+            Box::new(|b| {
+                let v = b["frames"][0]["views"][0].clone();
+                b["frames"][0]["views"] = json!([v]);
+            }),
+            "frames[0].views",
+        ),
+        (
+            Box::new(|b| {
+                b.as_object_mut().unwrap().remove("cameras");
+                b["rig"] = json!("nope");
+            }),
+            "rig",
+        ),
+    ];
+    for (mutate, field) in cases {
+        let mut body = request("dlt");
+        mutate(&mut body);
+        let (status, out) = post(&server, &body).await;
+        assert_eq!(status, 422, "{field}: {out}");
+        assert_eq!(out["error"]["code"], "invalid_request", "{field}: {out}");
+        assert!(
+            out["error"]["field"].as_str().unwrap().starts_with(field),
+            "{field}: {out}"
+        );
+    }
+    // Non-finite numbers cannot be written in JSON; out-of-range ones are refused.
+    let text = serde_json::to_string(&request("dlt"))
+        .unwrap()
+        .replacen("4000.0", "1e999", 1);
+    let r = reqwest::Client::new()
+        .post(server.url("/v1/triangulate"))
+        .header("content-type", "application/json")
+        .body(text)
+        .send()
+        .await
+        .unwrap();
+    assert!(r.status() == 400 || r.status() == 422, "{}", r.status());
+}
+
+#[tokio::test]
+async fn a_body_over_the_limit_is_413() {
+    let limit = 1024;
+    let server =
+        Server::start_with(ServerOptions::default().arg("--max-body-bytes", &limit.to_string()));
+    let request = request("dlt");
+    assert!(serde_json::to_vec(&request).unwrap().len() > limit);
+    let (status, body) = post(&server, &request).await;
+    assert_eq!(status, 413, "{body}");
+    assert_eq!(body["error"]["code"], "payload_too_large");
+}
+
+/// A request whose body arrives in two halves, `pause` apart.
+fn slow_body(body: &Value, pause: Duration) -> reqwest::Body {
+    let bytes = serde_json::to_vec(body).unwrap();
+    let (head, tail) = bytes.split_at(bytes.len() / 2);
+    let (head, tail) = (head.to_vec(), tail.to_vec());
+    let stream = futures::stream::once(async move { Ok::<_, std::io::Error>(head) }).chain(
+        futures::stream::once(async move {
+            tokio::time::sleep(pause).await;
+            Ok(tail)
+        }),
+    );
+    reqwest::Body::wrap_stream(stream)
+}
+
+use futures::StreamExt as _;
+
+async fn post_slow(url: String, body: Value, pause: Duration) -> u16 {
+    reqwest::Client::new()
+        .post(url)
+        .header("content-type", "application/json")
+        .body(slow_body(&body, pause))
+        .send()
+        .await
+        .map(|r| r.status().as_u16())
+        .unwrap_or(0)
+}
+
+#[tokio::test]
+async fn requests_over_the_concurrency_limit_get_429_while_the_rest_succeed() {
+    let limit = 2;
+    let server =
+        Server::start_with(ServerOptions::default().arg("--max-concurrent", &limit.to_string()));
+    let url = server.url("/v1/triangulate");
+    let slow: Vec<_> = (0..limit)
+        .map(|_| {
+            tokio::spawn(post_slow(
+                url.clone(),
+                request("dlt"),
+                Duration::from_millis(1500),
+            ))
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let mut excess = Vec::new();
+    for _ in 0..3 {
+        let (status, body) = post(&server, &request("dlt")).await;
+        assert_eq!(body["error"]["code"], "overloaded", "{body}");
+        excess.push(status);
+    }
+    assert_eq!(excess, [429, 429, 429]);
+    for handle in slow {
+        assert_eq!(handle.await.unwrap(), 200);
+    }
+    let (status, _) = post(&server, &request("dlt")).await;
+    assert_eq!(status, 200, "after the burst the server answers normally");
+}
+
+#[tokio::test]
+async fn sigterm_lets_the_request_in_flight_finish_then_exits_0() {
+    let mut server = Server::start();
+    server.wait_ready().await;
+    let in_flight = tokio::spawn(post_slow(
+        server.url("/v1/triangulate"),
+        request("dlt"),
+        Duration::from_millis(1500),
+    ));
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    server.signal("TERM");
+    assert_eq!(
+        in_flight.await.unwrap(),
+        200,
+        "the request in flight completes"
+    );
+    let status = tokio::task::spawn_blocking(move || server.wait_exit(Duration::from_secs(20)))
+        .await
+        .unwrap();
+    assert_eq!(status.code(), Some(0));
+}
+
+#[tokio::test]
+async fn rigs_are_registered_used_and_survive_a_restart() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    let rig = json!({"cameras": ring_cameras(3)});
+    let r = client
+        .put(server.url("/v1/rigs/studio-a"))
+        .json(&rig)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let r = client
+        .put(server.url("/v1/rigs/studio-a"))
+        .json(&rig)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200, "replacing is not creating");
+
+    let mut body = request("dlt");
+    body.as_object_mut().unwrap().remove("cameras");
+    body["rig"] = json!("studio-a");
+    let (status, out) = post(&server, &body).await;
+    assert_eq!(status, 200, "{out}");
+    assert_points_recovered(&out);
+
+    let list: Value = client
+        .get(server.url("/v1/rigs"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(list["rigs"][0]["id"], "studio-a");
+    let r = client
+        .put(server.url("/v1/rigs/..%2Fescape"))
+        .json(&rig)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422);
+
+    // What a restarted server would load from the same data directory.
+    let data_dir = server.data_dir.path().to_path_buf();
+    let store = upose3d::rigs::RigStore::open(&data_dir).unwrap();
+    assert_eq!(store.get("studio-a").unwrap().len(), 3);
+
+    let r = client
+        .delete(server.url("/v1/rigs/studio-a"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 204);
+    let r = client
+        .get(server.url("/v1/rigs/studio-a"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 404);
+    assert!(upose3d::rigs::RigStore::open(&data_dir)
+        .unwrap()
+        .get("studio-a")
+        .is_err());
+}

@@ -1,0 +1,90 @@
+"""Training: targets, schedule, evaluation geometry, a short run with checkpoint and resume."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+from support import requires_mocap
+
+from upose3d_train import camera as cam_mod
+from upose3d_train import compiler as C, evaluate, skeleton, synth, train as TR
+
+torch.set_num_threads(1)
+NAMES = skeleton.COCO_17
+
+
+def toy_window(rng, n_frames: int) -> np.ndarray:
+    """(T, 17, 3) metres: a crude standing body."""
+    base = np.zeros((len(NAMES), 3))
+    base[:, 2] = np.linspace(1.7, 0.05, len(NAMES))
+    for k, name in enumerate(NAMES):
+        base[k, 1] = 0.15 if "left" in name else (-0.15 if "right" in name else 0.0)
+    return base[None] + rng.normal(0, 0.01, (n_frames, len(NAMES), 3))
+
+
+def test_targets_are_normalized_undistorted_truth(rng):
+    cfg = synth.SynthConfig(window=3, joints=NAMES)
+    for _ in range(5):
+        sample = synth.make_sample(rng, toy_window(rng, 3), cfg, n_views=3)
+        w = TR.window_from_sample(sample, target_limit=5.0)
+        assert w.points.shape == (3, 3, len(NAMES), 3, 5) and w.target.shape == (3, 3, len(NAMES), 2)
+        for v, cam in enumerate(sample.cameras):
+            truth, front = cam_mod.project_undistorted(cam, sample.joints3d)
+            use = w.weight[v] > 0
+            assert not (use & ~front).any()
+            back = w.target[v] * w.scale[v] + w.centre[v]
+            np.testing.assert_allclose(back[use], truth[use], rtol=1e-5, atol=1e-3)
+            assert (np.abs(w.target[v][use]) <= 5.0).all()
+
+
+def test_schedule_warmup_cosine_and_time_budget():
+    optim = TR.OptimConfig(lr=1.0, warmup_steps=10, steps=110, min_lr_ratio=0.1)
+    assert TR.learning_rate(0, optim) == pytest.approx(0.1)
+    assert TR.learning_rate(9, optim) == pytest.approx(1.0)
+    assert TR.learning_rate(60, optim) == pytest.approx(0.55)
+    assert TR.learning_rate(110, optim) == pytest.approx(0.1)
+    timed = dataclasses.replace(optim, time_budget_minutes=1.0)
+    assert TR.learning_rate(20, timed, elapsed_s=60.0) == pytest.approx(0.1)
+    assert TR.schedule_progress(20, timed, elapsed_s=30.0) == pytest.approx(0.5)
+
+
+def test_weighted_dlt_recovers_points(rng):
+    cfg = synth.SynthConfig(window=2, joints=NAMES)
+    sample = synth.make_sample(rng, toy_window(rng, 2), cfg, n_views=4)
+    truth = np.stack([cam_mod.project_undistorted(c, sample.joints3d)[0] for c in sample.cameras])
+    sigma = np.ones(truth.shape)
+    use = np.all(np.isfinite(truth), axis=-1)
+    X, ok = evaluate.weighted_dlt(sample.cameras, truth, sigma, use)
+    assert ok.all()
+    np.testing.assert_allclose(X, sample.joints3d, atol=1e-6)
+    use[1:] = False  # a single view cannot triangulate
+    _, ok = evaluate.weighted_dlt(sample.cameras, truth, sigma, use)
+    assert not ok.any()
+
+
+def test_config_presets_round_trip(tmp_path):
+    for cfg in TR.PRESETS.values():
+        assert TR.TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps(TR.PRESETS["tiny"].to_dict()))
+    assert TR.load_config(str(path)) == TR.PRESETS["tiny"]
+
+
+@requires_mocap
+def test_short_run_checkpoints_and_resumes(tmp_path):
+    tiny = TR.PRESETS["tiny"]
+    cfg = dataclasses.replace(tiny, threads=1, data=dataclasses.replace(tiny.data, val_samples=2, reuse=2, pool_samples=8))
+    run = tmp_path / "run"
+    TR.train(dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, steps=2)), run)
+    state = TR.load_checkpoint(run / TR.CHECKPOINT_NAME)
+    assert state["step"] == 2 and (run / TR.BEST_NAME).is_file()
+    TR.train(cfg, run, resume=True)
+    records = [json.loads(line) for line in (run / TR.LOG_NAME).read_text().splitlines()]
+    assert [r["step"] for r in records if r["event"] == "train"] == [1, 2, 3, 4]
+    assert records[-1]["event"] == "done" and records[-1]["step"] == 4
+    val = [r for r in records if r["event"] == "val"]
+    assert val and all(np.isfinite(r["val_loss"]) and np.isfinite(r["val_2d_px"]) for r in val)
+    model, loaded_cfg, _ = TR.model_from_checkpoint(run / TR.CHECKPOINT_NAME)
+    assert isinstance(model, C.PoseCompiler) and loaded_cfg.model == cfg.model
