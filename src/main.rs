@@ -18,7 +18,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Run the HTTP inference server.
+    /// Run the HTTP inference server (a flag given twice: the last one wins).
+    #[command(args_override_self = true)]
     Serve(ServeConfig),
 }
 

@@ -98,9 +98,21 @@ fn the_table_reproduces_the_flow() {
         worst.1
     );
     assert!(TableSpec::default().step <= TEST_TABLE.step);
-    // Outside the grid the exact flow answers.
-    let far = Vector2::new(30.0, -25.0);
-    assert!((table.log_density_gradient_hessian(&far).0 - flow.log_density(&far)).abs() < 1e-12);
+    // Outside the grid: continuous across the border, concave, and still decaying.
+    let edge = TEST_TABLE.half_width - 2.0 * TEST_TABLE.step;
+    let (inside, _, _) = table.log_density_gradient_hessian(&Vector2::new(edge - 1e-9, 0.3));
+    let (outside, _, _) = table.log_density_gradient_hessian(&Vector2::new(edge + 1e-9, 0.3));
+    assert!((inside - outside).abs() < 1e-6, "{inside} vs {outside}");
+    let (near, _, _) = table.log_density_gradient_hessian(&Vector2::new(edge + 1.0, 0.3));
+    let (far, _, far_hessian) = table.log_density_gradient_hessian(&Vector2::new(edge + 30.0, 0.3));
+    assert!(
+        far < near
+            && far_hessian
+                .symmetric_eigen()
+                .eigenvalues
+                .iter()
+                .all(|v| *v <= 1e-12)
+    );
 }
 
 #[test]
@@ -133,6 +145,11 @@ fn rle_keypoint_density_gradient_matches_finite_differences() {
 /// `count` cameras on a circle of 4 m radius in the horizontal plane, spanning
 /// `spread` radians of yaw, all looking at the origin (mm).
 fn ring(count: usize, spread: f64) -> Vec<Camera> {
+    ring_in(count, spread, 1.0, "mm")
+}
+
+/// The same rig with world units `per_mm` times millimetres.
+fn ring_in(count: usize, spread: f64, per_mm: f64, units: &str) -> Vec<Camera> {
     (0..count)
         .map(|i| {
             let yaw = if count > 1 {
@@ -151,8 +168,8 @@ fn ring(count: usize, spread: f64) -> Vec<Camera> {
                 },
                 rotation: None,
                 rvec: Some([0.0, yaw, 0.0]),
-                translation: [0.0, 0.0, 4000.0],
-                units: Some("mm".into()),
+                translation: [0.0, 0.0, 4000.0 * per_mm],
+                units: Some(units.into()),
             };
             Camera::from_spec(&spec).unwrap()
         })
@@ -230,6 +247,52 @@ fn mle_beats_dlt_with_a_gross_outlier_view_and_says_which_view_it_discounted() {
         );
         assert_eq!(mle.views_discounted, vec![3], "{solver:?}");
         assert!(mle.covariance.is_some());
+    }
+}
+
+#[test]
+fn the_solution_does_not_depend_on_the_rig_units() {
+    let truth_mm = Vector3::new(150.0, -320.0, 90.0);
+    let (mm, m) = (ring(4, 1.8), ring_in(4, 1.8, 1e-3, "m"));
+    let pixels: Vec<Vector2<f64>> = mm
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            c.project(&truth_mm).unwrap() + Vector2::new(2.0 * (i as f64).sin(), -1.5 + i as f64)
+        })
+        .collect();
+    let observations = image_observations(&pixels, 3.0, &ResidualModel::StudentT { dof: 3.0 });
+    for solver in [Solver3d::Lbfgs, Solver3d::Newton] {
+        let in_mm = solve_joint(
+            &mm,
+            &observations,
+            dlt(&mm, &pixels, 3.0),
+            &MleParams {
+                solver,
+                ..MleParams::for_units("mm")
+            },
+        )
+        .unwrap();
+        let in_m = solve_joint(
+            &m,
+            &observations,
+            dlt(&m, &pixels, 3.0),
+            &MleParams {
+                solver,
+                ..MleParams::for_units("m")
+            },
+        )
+        .unwrap();
+        assert!(in_mm.converged && in_m.converged, "{solver:?}");
+        let gap = (in_m.estimate.point_in_world * 1e3 - in_mm.estimate.point_in_world).norm();
+        assert!(
+            gap < 1e-2,
+            "{solver:?}: m and mm solutions differ by {gap} mm"
+        );
+        assert!(
+            in_mm.iterations > 0 && in_m.iterations > 0,
+            "{solver:?} must move off the DLT start"
+        );
     }
 }
 

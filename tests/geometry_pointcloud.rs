@@ -1,10 +1,7 @@
 //! The point-cloud contract with training: `tests/fixtures/pointcloud_golden.json`
 //! (written by `training/`, format in docs/pointcloud.md) must be reproduced by
 //! `build_point_clouds` to the file's tolerance (1e-5).
-//!
-//! While the golden file does not exist yet the test says so and passes; set
-//! `UPOSE3D_REQUIRE_GOLDEN=1` (CI, once the file is committed) to make its absence a
-//! failure.
+//! The file is committed; its absence is a failure.
 
 use serde::Deserialize;
 use upose3d::camera::{cameras_from_specs, CameraSpec};
@@ -48,15 +45,7 @@ struct Expected {
 
 #[test]
 fn point_clouds_reproduce_the_golden_vectors() {
-    let Ok(text) = std::fs::read_to_string(GOLDEN) else {
-        let required = std::env::var_os("UPOSE3D_REQUIRE_GOLDEN").is_some();
-        assert!(
-            !required,
-            "{GOLDEN} is missing and UPOSE3D_REQUIRE_GOLDEN is set"
-        );
-        eprintln!("skipped: {GOLDEN} not present yet");
-        return;
-    };
+    let text = std::fs::read_to_string(GOLDEN).unwrap_or_else(|e| panic!("{GOLDEN}: {e}"));
     let golden: Golden = serde_json::from_str(&text).expect("golden file parses");
     let tolerance = golden.tolerance.unwrap_or(DEFAULT_TOLERANCE);
     assert!(!golden.cases.is_empty(), "golden file has no cases");

@@ -210,3 +210,48 @@ fn a_missing_onnx_runtime_names_the_setup_command() {
     assert!(!status.success());
     assert!(output.contains("scripts/setup-ort.sh"), "{output}");
 }
+
+#[tokio::test]
+async fn readiness_is_503_with_a_json_error_until_every_model_is_warm() {
+    // The shipped BlazePose models with many sessions take a while to load and warm up.
+    let options = common::ServerOptions {
+        models: Some(common::repo_root().join("models")),
+        ..Default::default()
+    }
+    .arg("--pool-size", "6");
+    let server = Server::start_with(options);
+    let client = reqwest::Client::new();
+    let r = client
+        .get(server.url("/health/ready"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 503);
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "not_ready");
+    let r = client
+        .get(server.url("/v2/health/ready"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 503);
+    assert_eq!(
+        client
+            .get(server.url("/health/live"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    server.wait_ready().await;
+    let models: Value = client
+        .get(server.url("/v1/models"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(models["models"].as_array().unwrap().len(), 2);
+}

@@ -16,7 +16,7 @@ use super::types::{
 };
 use super::AppState;
 use crate::camera::{cameras_from_specs, Camera, CameraSpec};
-use crate::density::{ResidualModel, RLE_LAPLACE_SCALE};
+use crate::density::{ResidualModel, DEFAULT_STUDENT_DOF, RLE_LAPLACE_SCALE};
 use crate::triangulate::mle::{
     mle_clip, sigma_from_score, MleEstimate, MleParams, ViewKeypoints, DEFAULT_SIGMA_PX,
 };
@@ -183,6 +183,9 @@ fn solver_for(options: &TriangulateOptions) -> Result<Solve, ApiError> {
             Ok(Solve::Native(triangulate::Method::Ransac(params)))
         }
         Method::Mle => Ok(Solve::Mle(match options.density.unwrap_or_default() {
+            Density::Student => ResidualModel::StudentT {
+                dof: DEFAULT_STUDENT_DOF,
+            },
             Density::Laplace => ResidualModel::Laplace {
                 scale: RLE_LAPLACE_SCALE,
             },

@@ -38,8 +38,11 @@ impl Method {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum Density {
-    /// Laplace with RLE's residual scale: robust to a gross outlier view (default).
+    /// Bivariate Student-t (3 degrees of freedom): heavy tails whose pull redescends,
+    /// so a confidently wrong view is rejected (default).
     #[default]
+    Student,
+    /// Laplace with RLE's residual scale.
     Laplace,
     /// Gaussian: weighted least squares in pixels.
     Gaussian,
@@ -60,7 +63,7 @@ pub struct TriangulateOptions {
     /// RANSAC inlier threshold, raw pixels (default 15).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ransac_threshold_px: Option<f64>,
-    /// `mle`: the density of a keypoint given its sigma (default `laplace`).
+    /// `mle`: the density of a keypoint given its sigma (default `student`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub density: Option<Density>,
     /// upose3d: a joint whose largest 3D standard deviation exceeds this (rig units) is null.

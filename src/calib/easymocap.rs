@@ -28,7 +28,7 @@ pub(crate) fn import(files: &[(&str, &str)]) -> Result<Vec<CameraSpec>, CalibErr
     let mut names: Option<Vec<String>> = None;
     for (file, text) in files {
         let storage = parse(file, text)?;
-        for (key, value) in storage.entries {
+        for (key, value) in storage.into_entries() {
             if key == NAMES_KEY {
                 let list = name_list(file, &value)?;
                 match &names {
@@ -41,20 +41,18 @@ pub(crate) fn import(files: &[(&str, &str)]) -> Result<Vec<CameraSpec>, CalibErr
                     }
                     _ => names = Some(list),
                 }
-            } else if merged.get(&key).is_some() {
+            } else if !merged.insert(key.clone(), value) {
                 return Err(CalibError::invalid(
                     &label,
                     &key,
                     "defined in more than one file",
                 ));
-            } else {
-                merged.entries.push((key, value));
             }
         }
     }
     let names = names.unwrap_or_else(|| {
         merged
-            .entries
+            .entries()
             .iter()
             .filter_map(|(key, _)| key.strip_prefix(INTRINSICS_PREFIX).map(str::to_owned))
             .collect()

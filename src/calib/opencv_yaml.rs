@@ -137,7 +137,11 @@ pub(crate) fn parse(file: &str, text: &str) -> Result<FileStorage, CalibError> {
             YamlValue::Scalar(unquote(file, line.number, rest)?)
         };
         if !storage.insert(key.clone(), value) {
-            return Err(line_error(file, line.number, format!("duplicate key '{key}'")));
+            return Err(line_error(
+                file,
+                line.number,
+                format!("duplicate key '{key}'"),
+            ));
         }
         index = block_end;
     }
@@ -433,6 +437,21 @@ mod tests {
                 "b # not a comment".into()
             ]))
         );
+    }
+
+    #[test]
+    fn large_documents_parse_in_linear_time() {
+        // Quadratic key lookups or sequence scans would take minutes here.
+        const KEYS: usize = 100_000;
+        let many_keys: String = (0..KEYS).map(|i| format!("k{i}: {i}\n")).collect();
+        let storage = parse("big.yml", &many_keys).unwrap();
+        assert_eq!(storage.entries().len(), KEYS);
+        assert_eq!(
+            storage.get("k99999"),
+            Some(&YamlValue::Scalar("99999".into()))
+        );
+        let unterminated = format!("a: [ 1,\n{}", "  2,\n".repeat(KEYS));
+        assert!(parse("big.yml", &unterminated).is_err());
     }
 
     #[test]

@@ -24,7 +24,7 @@ mod spec;
 
 pub use distortion::{Distortion, FisheyeCoefficients, OpenCvCoefficients};
 pub use epipolar::{closest_point_on_line, epipolar_line, fundamental_matrix};
-pub use model::{Camera, Intrinsics, Ray};
+pub use model::{rotation_from_rodrigues, Camera, Intrinsics, Ray};
 pub use spec::{cameras_from_specs, CameraSpec, DistortionModel, DistortionSpec};
 
 /// Errors of camera validation and of the camera's geometric operations.

@@ -1,7 +1,7 @@
 //! Densities of one 2D keypoint, the likelihood terms of the 3D solve
 //! (docs/flow.md): RLE (a Laplace residual base times a RealNVP flow, Li et al.
-//! ICCV 2021), and plain Gaussian and Laplace densities for sources that give only
-//! sigma. Every density is evaluated as `−log P(x)` with its gradient in `x` and a
+//! ICCV 2021), and plain Gaussian, Laplace and Student-t densities for sources that
+//! give only sigma. Every density is evaluated as `−log P(x)` with its gradient in `x` and a
 //! positive semi-definite curvature (a Gauss-Newton / IRLS approximation of the
 //! Hessian) for the solver and the covariance.
 
@@ -11,7 +11,8 @@ mod table;
 
 pub use flow::{FlowLayer, Linear, RealNvp, FLOW_FORMAT};
 pub use residual::{
-    KeypointDensity, NegLogDensity, ResidualModel, LAPLACE_SMOOTHING, RLE_LAPLACE_SCALE,
+    KeypointDensity, NegLogDensity, ResidualModel, DEFAULT_STUDENT_DOF, LAPLACE_SMOOTHING,
+    RLE_LAPLACE_SCALE,
 };
 pub use table::{FlowTable, TableSpec};
 

@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use nalgebra::{Matrix2, SymmetricEigen, Vector2};
+use nalgebra::{Matrix2, Vector2};
 
 use super::table::FlowTable;
 
@@ -14,6 +14,10 @@ pub const RLE_LAPLACE_SCALE: f64 = std::f64::consts::FRAC_1_SQRT_2;
 /// below any keypoint's real uncertainty), so gradient-based solvers see a smooth
 /// objective.
 pub const LAPLACE_SMOOTHING: f64 = 0.1;
+/// Degrees of freedom of the Student-t density given to sigma-only keypoints: heavy
+/// enough tails that a gross outlier view is rejected, close enough to Gaussian that
+/// inliers lose little (`benches/mle_accuracy.rs`).
+pub const DEFAULT_STUDENT_DOF: f64 = 3.0;
 const LOG_TWO_PI: f64 = 1.837_877_066_409_345_5;
 
 /// The shape of a keypoint's density in normalized residual units `y = (x − mu) / sigma`.
@@ -23,6 +27,9 @@ pub enum ResidualModel {
     Gaussian,
     /// Laplace with scale `b` per axis (`−log Q = log 2b + |y| / b`).
     Laplace { scale: f64 },
+    /// Bivariate Student-t with `dof` degrees of freedom: heavy tails whose influence
+    /// redescends, so a gross outlier view stops pulling the solution at all.
+    StudentT { dof: f64 },
     /// RLE: Laplace `Q` (scale `b`) times the flow density `G`, tabulated.
     Rle { scale: f64, flow: Arc<FlowTable> },
 }
@@ -65,11 +72,35 @@ fn laplace_terms(y: &Vector2<f64>, scale: f64) -> NegLogDensity {
     }
 }
 
+/// `−log` of the bivariate Student-t: `log 2π + (ν + 2)/2 · log(1 + |y|²/ν)`.
+/// Solver curvature: the IRLS / majorizer weight `(ν + 2) / (ν + |y|²)`. Information:
+/// the Fisher information `(ν + 2) / (ν + 4)` at the mode, decaying like `1/|y|²`.
+fn student_terms(y: &Vector2<f64>, dof: f64) -> NegLogDensity {
+    let r2 = y.norm_squared();
+    let weight = (dof + 2.0) / (dof + r2);
+    let information = dof * (dof + 2.0) / ((dof + 4.0) * (dof + r2));
+    NegLogDensity {
+        value: LOG_TWO_PI + 0.5 * (dof + 2.0) * (r2 / dof).ln_1p(),
+        gradient: y * weight,
+        curvature: Matrix2::identity() * weight,
+        information: Matrix2::identity() * information,
+    }
+}
+
 /// The PSD part of a symmetric 2×2 matrix (negative eigenvalues set to zero).
 pub(crate) fn psd_part(m: &Matrix2<f64>) -> Matrix2<f64> {
-    let eigen = SymmetricEigen::new(*m);
-    let clamped = eigen.eigenvalues.map(|v| v.max(0.0));
-    eigen.eigenvectors * Matrix2::from_diagonal(&clamped) * eigen.eigenvectors.transpose()
+    let (a, b, c) = (m[(0, 0)], 0.5 * (m[(0, 1)] + m[(1, 0)]), m[(1, 1)]);
+    let mean = 0.5 * (a + c);
+    let radius = (0.25 * (a - c) * (a - c) + b * b).sqrt();
+    let (high, low) = (mean + radius, mean - radius);
+    if low >= 0.0 {
+        Matrix2::new(a, b, b, c)
+    } else if high <= 0.0 {
+        Matrix2::zeros()
+    } else {
+        // high · (projector onto the eigenvector of `high`) = high (M − low I) / (high − low)
+        (Matrix2::new(a, b, b, c) - Matrix2::identity() * low) * (high / (high - low))
+    }
 }
 
 impl ResidualModel {
@@ -82,6 +113,7 @@ impl ResidualModel {
                 curvature: Matrix2::identity(),
                 information: Matrix2::identity(),
             },
+            ResidualModel::StudentT { dof } => student_terms(y, *dof),
             ResidualModel::Laplace { scale } => laplace_terms(y, *scale),
             ResidualModel::Rle { scale, flow } => {
                 let q = laplace_terms(y, *scale);
@@ -203,6 +235,23 @@ mod tests {
         let inlier = model.evaluate(&Vector2::new(0.1, 0.1)).information[(0, 0)];
         let outlier = model.evaluate(&Vector2::new(30.0, 0.1)).information[(0, 0)];
         assert!(outlier < inlier / 20.0);
+    }
+
+    #[test]
+    fn psd_part_keeps_the_positive_eigen_directions() {
+        let m = Matrix2::new(2.0, 1.5, 1.5, -1.0);
+        let eigen = m.symmetric_eigen();
+        let expected = {
+            let clamped = eigen.eigenvalues.map(|v: f64| v.max(0.0));
+            eigen.eigenvectors * Matrix2::from_diagonal(&clamped) * eigen.eigenvectors.transpose()
+        };
+        assert!((psd_part(&m) - expected).norm() < 1e-12);
+        assert_eq!(
+            psd_part(&Matrix2::new(-1.0, 0.0, 0.0, -2.0)),
+            Matrix2::zeros()
+        );
+        let spd = Matrix2::new(2.0, 0.5, 0.5, 1.0);
+        assert_eq!(psd_part(&spd), spd);
     }
 
     #[test]

@@ -1,12 +1,17 @@
 //! A tabulated RealNVP log-density: `log G` sampled once on a regular grid and
 //! read back by bicubic (Catmull-Rom) interpolation with analytic derivatives, so
 //! the solver's hot path costs a few dozen multiplications per keypoint instead of
-//! a pass through the flow's networks. Outside the grid the exact flow is used.
+//! a pass through the flow's networks. Outside the grid, a concave second-order
+//! continuation from its border.
 
 use nalgebra::{Matrix2, Vector2};
 use rayon::prelude::*;
 
 use super::flow::RealNvp;
+use super::residual::psd_part;
+
+/// Cells kept between a continuation's anchor and the grid's edge (the 4×4 stencil).
+const BORDER_CELLS: f64 = 2.0;
 
 /// Grid extent and spacing, in normalized residual units (sigmas).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -100,18 +105,37 @@ impl FlowTable {
         fits.then(|| (i as usize, u - i))
     }
 
-    /// `log G(y)`, its gradient and Hessian.
+    /// `log G(y)`, its gradient and Hessian. Outside the grid, the second-order
+    /// continuation from the nearest point of the grid, keeping only the concave part
+    /// of its Hessian: smooth across the border, and a density that keeps decaying in
+    /// the far tail (where the flow, with its bounded `tanh` scales, is Gaussian-like).
     pub fn log_density_gradient_hessian(
         &self,
         y: &Vector2<f64>,
     ) -> (f64, Vector2<f64>, Matrix2<f64>) {
-        match (self.cell(y.x), self.cell(y.y)) {
-            (Some((i, tx)), Some((j, ty))) => self.interpolate(i, tx, j, ty),
-            _ => {
-                let (value, gradient) = self.flow.log_density_and_gradient(y);
-                (value, gradient, self.flow.log_density_hessian(y))
-            }
+        if let (Some((i, tx)), Some((j, ty))) = (self.cell(y.x), self.cell(y.y)) {
+            return self.interpolate(i, tx, j, ty);
         }
+        let limit = self.spec.half_width - BORDER_CELLS * self.spec.step;
+        let border = y.map(|v| {
+            if v.is_finite() {
+                v.clamp(-limit, limit)
+            } else {
+                0.0
+            }
+        });
+        let (Some((i, tx)), Some((j, ty))) = (self.cell(border.x), self.cell(border.y)) else {
+            let (value, gradient) = self.flow.log_density_and_gradient(y);
+            return (value, gradient, self.flow.log_density_hessian(y));
+        };
+        let (value, gradient, hessian) = self.interpolate(i, tx, j, ty);
+        let concave = -psd_part(&(-hessian));
+        let d = y - border;
+        (
+            value + gradient.dot(&d) + 0.5 * d.dot(&(concave * d)),
+            gradient + concave * d,
+            concave,
+        )
     }
 
     fn interpolate(

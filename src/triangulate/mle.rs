@@ -151,44 +151,78 @@ impl JointLikelihood<'_> {
         Some(total)
     }
 
+    /// The objective alone (line searches): `+inf` outside the domain.
     fn value(&self, point: &Vector3<f64>) -> f64 {
-        self.evaluate(point).map_or(f64::INFINITY, |e| e.value)
+        let mut total = 0.0;
+        for observation in self.observations {
+            let Some(camera) = self.cameras.get(observation.view) else {
+                return f64::INFINITY;
+            };
+            let pixel = match observation.branch {
+                Branch::Image => camera.project(point),
+                Branch::Compiler => camera.project_undistorted(point),
+            };
+            match pixel {
+                Ok(pixel) => total += observation.density.evaluate(&pixel).value,
+                Err(_) => return f64::INFINITY,
+            }
+        }
+        total
     }
 }
 
-impl CostFunction for JointLikelihood<'_> {
+/// The likelihood in whitened coordinates `δ`, `U = origin + map · δ` with
+/// `map = L⁻ᵀ` for the Cholesky factor `L` of the curvature at the start: there the
+/// problem is unit-free and well conditioned (identity curvature), so L-BFGS's first
+/// step has the right length whether the rig is in metres or millimetres.
+struct Whitened<'a> {
+    likelihood: &'a JointLikelihood<'a>,
+    origin: Vector3<f64>,
+    map: Matrix3<f64>,
+}
+
+impl Whitened<'_> {
+    fn point(&self, delta: &Vector3<f64>) -> Vector3<f64> {
+        self.origin + self.map * delta
+    }
+}
+
+impl CostFunction for Whitened<'_> {
     type Param = Vector3<f64>;
     type Output = f64;
 
-    fn cost(&self, point: &Self::Param) -> Result<Self::Output, ArgminError> {
-        Ok(self.value(point))
+    fn cost(&self, delta: &Self::Param) -> Result<Self::Output, ArgminError> {
+        Ok(self.likelihood.value(&self.point(delta)))
     }
 }
 
-impl Gradient for JointLikelihood<'_> {
+impl Gradient for Whitened<'_> {
     type Param = Vector3<f64>;
     type Gradient = Vector3<f64>;
 
-    fn gradient(&self, point: &Self::Param) -> Result<Self::Gradient, ArgminError> {
+    fn gradient(&self, delta: &Self::Param) -> Result<Self::Gradient, ArgminError> {
         // Outside the domain the cost is +inf; a zero gradient keeps the line search
         // from stepping further out.
-        Ok(self
-            .evaluate(point)
-            .map_or_else(Vector3::zeros, |e| e.gradient))
+        let gradient = self
+            .likelihood
+            .evaluate(&self.point(delta))
+            .map_or_else(Vector3::zeros, |e| e.gradient);
+        Ok(self.map.transpose() * gradient)
     }
 }
 
-/// Stops a solver when the parameter step falls below a tolerance.
+/// Stops a solver when the step in world units, `|map · Δδ|`, falls below a tolerance.
 struct StepTolerance<S> {
     inner: S,
     tolerance: f64,
+    map: Matrix3<f64>,
 }
 
 type LikelihoodState = IterState<Vector3<f64>, Vector3<f64>, (), (), (), f64>;
 
-impl<'a, S> Solver<JointLikelihood<'a>, LikelihoodState> for StepTolerance<S>
+impl<O, S> Solver<O, LikelihoodState> for StepTolerance<S>
 where
-    S: Solver<JointLikelihood<'a>, LikelihoodState>,
+    S: Solver<O, LikelihoodState>,
 {
     fn name(&self) -> &str {
         self.inner.name()
@@ -196,7 +230,7 @@ where
 
     fn init(
         &mut self,
-        problem: &mut Problem<JointLikelihood<'a>>,
+        problem: &mut Problem<O>,
         state: LikelihoodState,
     ) -> Result<(LikelihoodState, Option<KV>), ArgminError> {
         self.inner.init(problem, state)
@@ -204,7 +238,7 @@ where
 
     fn next_iter(
         &mut self,
-        problem: &mut Problem<JointLikelihood<'a>>,
+        problem: &mut Problem<O>,
         state: LikelihoodState,
     ) -> Result<(LikelihoodState, Option<KV>), ArgminError> {
         self.inner.next_iter(problem, state)
@@ -212,7 +246,7 @@ where
 
     fn terminate(&mut self, state: &LikelihoodState) -> TerminationStatus {
         if let (Some(now), Some(before)) = (state.get_param(), state.get_prev_param()) {
-            if (now - before).norm() < self.tolerance {
+            if (self.map * (now - before)).norm() < self.tolerance {
                 return TerminationStatus::Terminated(TerminationReason::SolverConverged);
             }
         }
@@ -220,11 +254,26 @@ where
     }
 }
 
+/// `L⁻ᵀ` for the curvature `L Lᵀ` (damped so it always factors).
+fn whitening_map(curvature: &Matrix3<f64>) -> Option<Matrix3<f64>> {
+    let scale = curvature.diagonal().amax().max(f64::MIN_POSITIVE);
+    let damped = curvature + Matrix3::identity() * (scale * NEWTON_DAMPING);
+    let l = damped.cholesky()?.l();
+    l.transpose().try_inverse()
+}
+
 fn solve_lbfgs(
-    problem: JointLikelihood<'_>,
+    problem: &JointLikelihood<'_>,
     init: Vector3<f64>,
+    start: &Evaluation,
     params: &MleParams,
 ) -> Option<(Vector3<f64>, u64, bool)> {
+    let map = whitening_map(&start.curvature)?;
+    let whitened = Whitened {
+        likelihood: problem,
+        origin: init,
+        map,
+    };
     let linesearch = MoreThuenteLineSearch::new();
     let lbfgs = LBFGS::new(linesearch, LBFGS_MEMORY)
         .with_tolerance_grad(f64::EPSILON)
@@ -232,9 +281,14 @@ fn solve_lbfgs(
     let solver = StepTolerance {
         inner: lbfgs,
         tolerance: params.tolerance,
+        map,
     };
-    let result = Executor::new(problem, solver)
-        .configure(|state| state.param(init).max_iters(params.max_iterations))
+    let result = Executor::new(whitened, solver)
+        .configure(|state| {
+            state
+                .param(Vector3::zeros())
+                .max_iters(params.max_iterations)
+        })
         .run()
         .ok()?;
     let state = result.state();
@@ -246,7 +300,7 @@ fn solve_lbfgs(
         .get_best_param()
         .copied()
         .or_else(|| state.get_param().copied())?;
-    Some((best, state.get_iter(), converged))
+    Some((init + map * best, state.get_iter(), converged))
 }
 
 fn solve_newton(
@@ -265,11 +319,11 @@ fn solve_newton(
         let mut accepted = None;
         for _ in 0..NEWTON_BACKTRACKS {
             let candidate = point + step * scale;
-            if let Some(evaluation) = problem.evaluate(&candidate) {
-                if evaluation.value <= current.value {
-                    accepted = Some((candidate, evaluation));
-                    break;
-                }
+            if problem.value(&candidate) <= current.value {
+                accepted = problem
+                    .evaluate(&candidate)
+                    .map(|evaluation| (candidate, evaluation));
+                break;
             }
             scale *= 0.5;
         }
@@ -303,14 +357,7 @@ pub fn solve_joint(
             view: observations.first().map_or(0, |o| o.view),
         })?;
     let solved = match params.solver {
-        Solver3d::Lbfgs => solve_lbfgs(
-            JointLikelihood {
-                cameras,
-                observations,
-            },
-            init,
-            params,
-        ),
+        Solver3d::Lbfgs => solve_lbfgs(&problem, init, &start, params),
         Solver3d::Newton => solve_newton(&problem, init, params),
     };
     let (mut point, iterations, converged) = solved.unwrap_or((init, 0, false));

@@ -104,6 +104,7 @@ impl Server {
                 }
             });
         }
+        drop(tx);
         let deadline = Instant::now() + START_TIMEOUT;
         let mut seen = Vec::new();
         let base = loop {
