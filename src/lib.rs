@@ -8,6 +8,7 @@
 pub mod api;
 pub mod calib;
 pub mod camera;
+pub mod compiler;
 pub mod config;
 pub mod density;
 pub mod models;

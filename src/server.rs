@@ -11,6 +11,7 @@ use tokio::net::TcpListener;
 use tokio::sync::{oneshot, Notify};
 
 use crate::api::{self, AppState, Limits};
+use crate::compiler::{Compiler, CompilerError};
 use crate::config::ServeConfig;
 use crate::models::{ModelError, ModelRegistry, RegistryOptions};
 use crate::rigs::{RigError, RigStore};
@@ -26,6 +27,8 @@ pub enum ServerError {
     Bind { addr: SocketAddr, message: String },
     #[error("cannot open the rig store: {0}")]
     Rigs(#[from] RigError),
+    #[error("pose compiler: {0}")]
+    Compiler(#[from] CompilerError),
     #[error("model loading failed: {0}")]
     Models(#[from] ModelError),
     #[error("the model loader stopped unexpectedly: {message}")]
@@ -104,20 +107,25 @@ fn spawn_model_loader(
     };
     tokio::spawn(async move {
         let loaded = tokio::task::spawn_blocking(move || {
-            ModelRegistry::load_dir(&environment, &dir, &options)
+            let registry = ModelRegistry::load_dir(&environment, &dir, &options)?;
+            let compiler = Compiler::from_registry(&registry)?;
+            Ok::<_, ServerError>((registry, compiler))
         })
         .await;
         match loaded {
-            Ok(Ok(registry)) => {
+            Ok(Ok((registry, compiler))) => {
                 tracing::info!(
                     models = registry.len(),
                     "all models loaded and warmed up; ready"
                 );
-                state.set_registry(registry);
+                if let Some(compiler) = &compiler {
+                    tracing::info!(model = %compiler.model.name, window = compiler.window, "pose compiler ready");
+                }
+                state.set_models(registry, compiler);
             }
             Ok(Err(e)) => {
                 tracing::error!(error = %e, "model loading failed; shutting down");
-                let _ = fatal.send(ServerError::Models(e));
+                let _ = fatal.send(e);
             }
             Err(e) => {
                 let _ = fatal.send(ServerError::Loader {

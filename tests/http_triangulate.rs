@@ -423,3 +423,63 @@ async fn rigs_are_registered_used_and_survive_a_restart() {
         .get("studio-a")
         .is_err());
 }
+
+/// Joints the fixture compiler knows (tests/fixtures/models/fixture-compiler.onnx).
+const COMPILER_JOINTS: [&str; 3] = ["left_shoulder", "right_shoulder", "left_hip"];
+
+#[tokio::test]
+async fn upose3d_runs_the_compiler_and_the_mle_and_reports_both_stages() {
+    let server = Server::start();
+    server.wait_ready().await;
+    let mut body = request("upose3d");
+    body["joints"] = json!(COMPILER_JOINTS);
+    let frame = body["frames"][0].clone();
+    body["frames"] = json!([frame.clone(), frame.clone(), frame]);
+    let (status, out) = post(&server, &body).await;
+    assert_eq!(status, 200, "{out}");
+    assert_eq!(out["method"], "upose3d");
+    assert_eq!(out["frames"].as_array().unwrap().len(), 3);
+    assert!(
+        out["timing_ms"]["compiler"].as_f64().is_some()
+            && out["timing_ms"]["mle"].as_f64().is_some(),
+        "{out}"
+    );
+    for f in 0..3 {
+        let frame = json!({"keypoints3d": out["frames"][f]["keypoints3d"].clone(), "views_used": out["frames"][f]["views_used"].clone()});
+        // The fixture compiler echoes each keypoint, but its random flow is not centred
+        // on zero, so the compiler branch pulls the optimum by up to a millimetre.
+        assert_points_within(&json!({"frames": [frame]}), 2.0);
+        assert!(out["frames"][f]["covariance"][0].is_array());
+    }
+    let stats: Value = reqwest::get(server.url("/v1/stats"))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert!(
+        stats["stages"]["compiler"]["last_1000"]["count"]
+            .as_u64()
+            .unwrap()
+            >= 1
+    );
+    assert!(
+        stats["stages"]["mle"]["last_1000"]["count"]
+            .as_u64()
+            .unwrap()
+            >= 1
+    );
+}
+
+#[tokio::test]
+async fn upose3d_without_a_compiler_model_is_422() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start_with(ServerOptions {
+        models: Some(dir.path().to_path_buf()),
+        ..Default::default()
+    });
+    server.wait_ready().await;
+    let (status, out) = post(&server, &request("upose3d")).await;
+    assert_eq!(status, 422, "{out}");
+    assert_eq!(out["error"]["field"], "options.method");
+}

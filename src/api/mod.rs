@@ -27,6 +27,7 @@ use tower_http::request_id::{
 };
 use tower_http::trace::TraceLayer;
 
+use crate::compiler::Compiler;
 use crate::models::ModelRegistry;
 use crate::rigs::RigStore;
 use crate::telemetry::Telemetry;
@@ -50,6 +51,7 @@ pub struct AppState {
     pub rigs: Arc<RigStore>,
     limiter: Arc<Semaphore>,
     registry: OnceLock<Arc<ModelRegistry>>,
+    compiler: OnceLock<Option<Arc<Compiler>>>,
 }
 
 impl AppState {
@@ -61,12 +63,21 @@ impl AppState {
             rigs: Arc::new(rigs),
             limiter,
             registry: OnceLock::new(),
+            compiler: OnceLock::new(),
         }
     }
 
-    /// Marks the service ready with its loaded models (once).
-    pub fn set_registry(&self, registry: ModelRegistry) {
+    /// Marks the service ready with its loaded models and compiler (once).
+    pub fn set_models(&self, registry: ModelRegistry, compiler: Option<Compiler>) {
+        let _ = self.compiler.set(compiler.map(Arc::new));
         let _ = self.registry.set(Arc::new(registry));
+    }
+
+    /// The pose compiler: `None` while loading, `Some(None)` when no compiler is loaded.
+    pub fn compiler(&self) -> Option<Option<&Arc<Compiler>>> {
+        self.registry
+            .get()
+            .map(|_| self.compiler.get().and_then(Option::as_ref))
     }
 
     /// The models, once every one is loaded and warmed up; `None` while loading.

@@ -18,7 +18,8 @@ use super::AppState;
 use crate::camera::{cameras_from_specs, Camera, CameraSpec};
 use crate::density::{ResidualModel, DEFAULT_STUDENT_DOF, RLE_LAPLACE_SCALE};
 use crate::triangulate::mle::{
-    mle_clip, sigma_from_score, MleEstimate, MleParams, ViewKeypoints, DEFAULT_SIGMA_PX,
+    mle_clip, sigma_from_score, CompilerBranch, MleEstimate, MleParams, ViewKeypoints,
+    DEFAULT_SIGMA_PX,
 };
 use crate::triangulate::{
     self, weight_from_sigma, JointEstimate, RansacParams, TriangulationParams, ViewObservations,
@@ -70,6 +71,22 @@ impl Clip {
 enum Solve {
     Native(triangulate::Method),
     Mle(ResidualModel),
+    /// Image branch (Student-t) plus the compiler branch.
+    Upose3d {
+        max_sigma_3d: Option<f64>,
+    },
+}
+
+/// Default `max_sigma_3d` for `upose3d`, in millimetres (scaled to the rig's units).
+pub const DEFAULT_MAX_SIGMA_3D_MM: f64 = 150.0;
+
+/// Millimetres in one unit of `units` (`mm` when unstated).
+fn mm_per_unit(units: &str) -> f64 {
+    match units {
+        "m" => 1000.0,
+        "cm" => 10.0,
+        _ => 1.0,
+    }
 }
 
 /// Triangulate 2D keypoints of calibrated views into 3D.
@@ -89,22 +106,62 @@ pub async fn triangulate(
     let solve = solver_for(&request.options)?;
     let clip = validate(specs, &request)?;
     let min_views = request.options.min_views.unwrap_or(triangulate::MIN_VIEWS);
+    let mut timing_ms = BTreeMap::new();
+
+    let refined = match solve {
+        Solve::Upose3d { .. } => {
+            let compiler = match state.compiler() {
+                None => return Err(ApiError::not_ready("models are still loading")),
+                Some(None) => {
+                    return Err(ApiError::invalid(
+                        "options.method",
+                        "method `upose3d` needs a compiler model; none is loaded",
+                    ))
+                }
+                Some(Some(compiler)) => Arc::clone(compiler),
+            };
+            let compile_started = Instant::now();
+            let refined = compiler
+                .refine(&clip.cameras, &clip.frames, &clip.joints)
+                .await
+                .map_err(|e| ApiError::internal(format!("pose compiler: {e}")))?;
+            let elapsed = compile_started.elapsed();
+            state.telemetry.record_stage("compiler", elapsed);
+            timing_ms.insert("compiler".to_string(), elapsed.as_secs_f64() * 1e3);
+            Some((compiler, refined))
+        }
+        _ => None,
+    };
 
     let solve_started = Instant::now();
     let (clip, frames) = tokio::task::spawn_blocking(move || {
-        let frames = run_solver(&clip, &solve, min_views);
+        let compiler = refined.as_ref().map(|(c, r)| CompilerBranch {
+            keypoints: r,
+            model: &c.density,
+        });
+        let frames = run_solver(&clip, &solve, min_views, compiler.as_ref());
         (clip, frames)
     })
     .await
     .map_err(|e| ApiError::internal(format!("triangulation task failed: {e}")))?;
     let frames = frames?;
     let solve_elapsed = solve_started.elapsed();
-    state.telemetry.record_stage(method.name(), solve_elapsed);
+    state.telemetry.record_stage(
+        if method == Method::Upose3d {
+            "mle"
+        } else {
+            method.name()
+        },
+        solve_elapsed,
+    );
 
-    let timing_ms = BTreeMap::from([
-        (method.name().to_string(), solve_elapsed.as_secs_f64() * 1e3),
-        ("total".to_string(), started.elapsed().as_secs_f64() * 1e3),
-    ]);
+    let solver_stage = if method == Method::Upose3d {
+        "mle"
+    } else {
+        method.name()
+    };
+    timing_ms.insert(solver_stage.to_string(), solve_elapsed.as_secs_f64() * 1e3);
+    timing_ms.insert("total".to_string(), started.elapsed().as_secs_f64() * 1e3);
     Ok(Json(TriangulateResponse {
         joints: clip.joints,
         units: clip.units,
@@ -116,7 +173,12 @@ pub async fn triangulate(
 }
 
 /// Runs the solver over the clip and formats every frame.
-fn run_solver(clip: &Clip, solve: &Solve, min_views: usize) -> Result<Vec<FrameOutput>, ApiError> {
+fn run_solver(
+    clip: &Clip,
+    solve: &Solve,
+    min_views: usize,
+    compiler: Option<&CompilerBranch<'_>>,
+) -> Result<Vec<FrameOutput>, ApiError> {
     match solve {
         Solve::Native(method) => {
             let params = TriangulationParams {
@@ -137,8 +199,36 @@ fn run_solver(clip: &Clip, solve: &Solve, min_views: usize) -> Result<Vec<FrameO
         }
         Solve::Mle(model) => {
             let params = MleParams::for_units(&clip.units);
-            let estimates = mle_clip(&clip.cameras, &clip.frames, model, min_views, &params);
+            let estimates = mle_clip(&clip.cameras, &clip.frames, model, None, min_views, &params);
             Ok(estimates
+                .iter()
+                .map(|frame| mle_frame_output(&clip.cameras, frame))
+                .collect())
+        }
+        Solve::Upose3d { max_sigma_3d } => {
+            let params = MleParams::for_units(&clip.units);
+            let image = ResidualModel::StudentT {
+                dof: DEFAULT_STUDENT_DOF,
+            };
+            let limit = max_sigma_3d.unwrap_or(DEFAULT_MAX_SIGMA_3D_MM / mm_per_unit(&clip.units));
+            let estimates = mle_clip(
+                &clip.cameras,
+                &clip.frames,
+                &image,
+                compiler,
+                min_views,
+                &params,
+            );
+            let confident: Vec<Vec<Option<MleEstimate>>> = estimates
+                .into_iter()
+                .map(|frame| {
+                    frame
+                        .into_iter()
+                        .map(|e| e.filter(|e| within_sigma(e, limit)))
+                        .collect()
+                })
+                .collect();
+            Ok(confident
                 .iter()
                 .map(|frame| mle_frame_output(&clip.cameras, frame))
                 .collect())
@@ -191,11 +281,13 @@ fn solver_for(options: &TriangulateOptions) -> Result<Solve, ApiError> {
             },
             Density::Gaussian => ResidualModel::Gaussian,
         })),
-        Method::Upose3d => Err(ApiError::invalid(
-            "options.method",
-            "method `upose3d` needs the pose compiler, which this build does not ship yet; \
-             use `mle`, `dlt` or `ransac`",
-        )),
+        Method::Upose3d => match options.max_sigma_3d {
+            Some(limit) if !(limit.is_finite() && limit > 0.0) => Err(ApiError::invalid(
+                "options.max_sigma_3d",
+                "must be a positive length in the rig's units",
+            )),
+            max_sigma_3d => Ok(Solve::Upose3d { max_sigma_3d }),
+        },
     }
 }
 
@@ -465,6 +557,15 @@ fn frame_output(
             .collect(),
         views_discounted: Vec::new(),
     }
+}
+
+/// Whether an estimate has a positive-definite covariance whose largest standard
+/// deviation is within `limit`.
+fn within_sigma(estimate: &MleEstimate, limit: f64) -> bool {
+    estimate
+        .covariance
+        .as_ref()
+        .is_some_and(|c| c.symmetric_eigen().eigenvalues.max().sqrt() <= limit)
 }
 
 /// Upper triangle `[cxx, cxy, cxz, cyy, cyz, czz]`.

@@ -16,7 +16,7 @@ use nalgebra::{Matrix2x3, Matrix3, Vector2, Vector3};
 
 use super::{JointEstimate, TriangulateError};
 use crate::camera::Camera;
-use crate::density::KeypointDensity;
+use crate::density::{KeypointDensity, ResidualModel};
 
 /// Default step tolerance, in millimetres (scaled to the rig's units).
 pub const DEFAULT_TOLERANCE_MM: f64 = 1e-3;
@@ -462,13 +462,98 @@ pub struct ViewKeypoints {
     pub sigma: Vec<[f64; 2]>,
 }
 
-/// Image-branch MLE of every joint of every frame, parallel over frames × joints:
-/// DLT (weights `1 / sigma`) to start, then [`solve_joint`]. `None` where a joint has
-/// fewer than `min_views` valid views or no estimate.
+/// The compiler's refined keypoint of one view and joint: `(mu, sigma)` in
+/// undistorted pixels.
+pub type CompilerKeypoint = Option<([f64; 2], [f64; 2])>;
+
+/// The compiler branch of a clip: `[frame][view][joint]` keypoints and their density.
+pub struct CompilerBranch<'a> {
+    pub keypoints: &'a [Vec<Vec<CompilerKeypoint>>],
+    pub model: &'a ResidualModel,
+}
+
+/// The likelihood terms and DLT observations of one joint in one frame.
+fn joint_terms(
+    cameras: &[Camera],
+    frame: &[ViewKeypoints],
+    compiler: Option<(&[Vec<CompilerKeypoint>], &ResidualModel)>,
+    joint: usize,
+    model: &ResidualModel,
+) -> (
+    Vec<MleObservation>,
+    Vec<super::Observation>,
+    Vec<super::Observation>,
+) {
+    let mut terms = Vec::with_capacity(2 * frame.len());
+    let (mut image_init, mut compiler_init) = (Vec::new(), Vec::new());
+    for (view, camera) in cameras.iter().enumerate() {
+        if let Some(keypoints) = frame.get(view) {
+            if let (Some(Some(pixel)), Some(sigma)) =
+                (keypoints.keypoints.get(joint), keypoints.sigma.get(joint))
+            {
+                let pixel = Vector2::from(*pixel);
+                let observation = super::weight_from_sigma(*sigma)
+                    .filter(|_| camera.contains_pixel(&pixel))
+                    .and_then(|w| super::Observation::from_raw_pixel(camera, view, pixel, w).ok());
+                let density = KeypointDensity::new(pixel, Vector2::from(*sigma), model.clone());
+                if let (Some(observation), Some(density)) = (observation, density) {
+                    image_init.push(observation);
+                    terms.push(MleObservation {
+                        view,
+                        branch: Branch::Image,
+                        density,
+                    });
+                }
+            }
+        }
+        let Some((refined, compiler_model)) = compiler else {
+            continue;
+        };
+        let Some(Some((mu, sigma))) = refined.get(view).and_then(|v| v.get(joint)) else {
+            continue;
+        };
+        let (mu, sigma) = (Vector2::from(*mu), Vector2::from(*sigma));
+        let Some(density) = KeypointDensity::new(mu, sigma, compiler_model.clone()) else {
+            continue;
+        };
+        if let (Some(weight), Ok(raw)) = (
+            super::weight_from_sigma([sigma.x, sigma.y]),
+            camera.raw_from_undistorted_pixel(&mu),
+        ) {
+            let normalized = camera.intrinsics().normalized_from_pixel(&mu);
+            compiler_init.push(super::Observation {
+                view,
+                raw_pixel: raw,
+                normalized,
+                weight,
+            });
+        }
+        terms.push(MleObservation {
+            view,
+            branch: Branch::Compiler,
+            density,
+        });
+    }
+    (terms, image_init, compiler_init)
+}
+
+fn distinct_views(terms: &[MleObservation]) -> usize {
+    let mut views: Vec<usize> = terms.iter().map(|t| t.view).collect();
+    views.sort_unstable();
+    views.dedup();
+    views.len()
+}
+
+/// MLE of every joint of every frame, parallel over frames × joints: the image
+/// branch (request keypoints with `model`) and, when given, the compiler branch.
+/// Starts from the DLT of the image keypoints (weights `1 / sigma`), or of the
+/// compiler's keypoints where fewer than two views detected the joint. `None` where a
+/// joint has evidence from fewer than `min_views` views, or no estimate.
 pub fn mle_clip(
     cameras: &[Camera],
     frames: &[Vec<ViewKeypoints>],
-    model: &crate::density::ResidualModel,
+    model: &ResidualModel,
+    compiler: Option<&CompilerBranch<'_>>,
     min_views: usize,
     params: &MleParams,
 ) -> Vec<Vec<Option<MleEstimate>>> {
@@ -476,45 +561,26 @@ pub fn mle_clip(
     let joints = frames
         .first()
         .and_then(|f| f.first())
-        .map_or(0, |v| v.keypoints.len());
-    let solve = |frame: &[ViewKeypoints], joint: usize| -> Option<MleEstimate> {
-        let mut init_observations = Vec::with_capacity(frame.len());
-        let mut terms = Vec::with_capacity(frame.len());
-        for (view, keypoints) in frame.iter().enumerate() {
-            let (Some(Some(pixel)), Some(sigma), Some(camera)) = (
-                keypoints.keypoints.get(joint),
-                keypoints.sigma.get(joint),
-                cameras.get(view),
-            ) else {
-                continue;
-            };
-            let pixel = Vector2::from(*pixel);
-            if !camera.contains_pixel(&pixel) {
-                continue;
-            }
-            let density = KeypointDensity::new(pixel, Vector2::from(*sigma), model.clone())?;
-            let weight = super::weight_from_sigma(*sigma)?;
-            init_observations
-                .push(super::Observation::from_raw_pixel(camera, view, pixel, weight).ok()?);
-            terms.push(MleObservation {
-                view,
-                branch: Branch::Image,
-                density,
-            });
-        }
-        if terms.len() < min_views.max(super::MIN_VIEWS) {
+        .map_or(0, |v| v.keypoints.len())
+        .max(1);
+    let solve = |t: usize, joint: usize| -> Option<MleEstimate> {
+        let branch = compiler.and_then(|c| c.keypoints.get(t).map(|k| (k.as_slice(), c.model)));
+        let (terms, image_init, compiler_init) =
+            joint_terms(cameras, &frames[t], branch, joint, model);
+        if distinct_views(&terms) < min_views.max(super::MIN_VIEWS) {
             return None;
         }
-        let init =
-            super::triangulate_dlt(cameras, &init_observations, &super::DltParams::default())
-                .ok()?;
+        let dlt = |observations: &[super::Observation]| {
+            super::triangulate_dlt(cameras, observations, &super::DltParams::default()).ok()
+        };
+        let init = dlt(&image_init).or_else(|| dlt(&compiler_init))?;
         solve_joint(cameras, &terms, init, params).ok()
     };
     let flat: Vec<Option<MleEstimate>> = (0..frames.len() * joints)
         .into_par_iter()
-        .map(|task| solve(&frames[task / joints.max(1)], task % joints.max(1)))
+        .map(|task| solve(task / joints, task % joints))
         .collect();
-    flat.chunks(joints.max(1))
+    flat.chunks(joints)
         .map(<[Option<MleEstimate>]>::to_vec)
         .take(frames.len())
         .collect()

@@ -9,6 +9,7 @@ metadata validation, session pools and warm-up without shipping real models.
 
 import json
 import pathlib
+import shutil
 
 import numpy as np
 import onnx
@@ -21,6 +22,8 @@ OPSET = 17
 IR_VERSION = 9
 FIXTURE_JOINTS = ["left_shoulder", "right_shoulder", "left_hip", "right_hip"]
 POINT_FEATURES = ["x", "y", "sigma_x", "sigma_y", "is_reference"]
+# The compiler fixture's flow: the random test flow of make_flow_fixture.py (run that first).
+FIXTURE_FLOW_NAME = "fixture-compiler.flow.json"
 SIGMA_FLOOR = 1e-3
 
 
@@ -78,11 +81,13 @@ def compiler_fixture() -> None:
     ]
     graph = helper.make_graph(nodes, "fixture_compiler", [points, mask], [mu, sigma], initializers)
     metadata = common_metadata("compiler") | {
+        "flow": FIXTURE_FLOW_NAME,
         "window": str(window),
         "point_features": json.dumps(POINT_FEATURES),
         "normalization": "reference-view box at the window centre (docs/pointcloud.md)",
     }
     save(graph, metadata, "fixture-compiler.onnx")
+    shutil.copyfile(ROOT / "tests" / "fixtures" / "flow" / "fixture.flow.json", OUT / FIXTURE_FLOW_NAME)
 
 
 def estimator_fixture() -> None:
@@ -120,7 +125,7 @@ def broken_fixture() -> None:
     out = OUT / "broken"
     out.mkdir(parents=True, exist_ok=True)
     model = onnx.load(OUT / "fixture-compiler.onnx")
-    keep = [(p.key, p.value) for p in model.metadata_props if p.key != "license"]
+    keep = [(p.key, p.value) for p in model.metadata_props if p.key not in ("license", "flow")]
     del model.metadata_props[:]
     for key, value in keep:
         entry = model.metadata_props.add()
