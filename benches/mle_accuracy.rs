@@ -142,6 +142,11 @@ fn mle_with(
 }
 
 fn main() {
+    // `cargo test --all-targets` runs bench binaries without `--bench`: stay quick there.
+    if !std::env::args().any(|a| a == "--bench") {
+        println!("mle_accuracy: run with `cargo bench --bench mle_accuracy`");
+        return;
+    }
     let cameras = rig::ring(VIEWS);
     let laplace = ResidualModel::Laplace {
         scale: RLE_LAPLACE_SCALE,

@@ -22,24 +22,10 @@ async fn becomes_ready_after_loading_and_warming_up_the_models() {
         let r = client.get(server.url(path)).send().await.expect("request");
         assert_eq!(r.status(), 200, "{path}");
     }
-    let ready: Value = client
-        .get(server.url("/health/ready"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let (_, ready) = server.get_json("/health/ready").await;
     assert_eq!(ready["models"], 2);
 
-    let models: Value = client
-        .get(server.url("/v1/models"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let (_, models) = server.get_json("/v1/models").await;
     let names: Vec<&str> = models["models"]
         .as_array()
         .unwrap()
@@ -58,13 +44,8 @@ async fn becomes_ready_after_loading_and_warming_up_the_models() {
 async fn unknown_routes_and_methods_get_json_errors() {
     let server = Server::start();
     let client = reqwest::Client::new();
-    let r = client
-        .get(server.url("/v1/nothing-here"))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 404);
-    let body: Value = r.json().await.unwrap();
+    let (status, body) = server.get_json("/v1/nothing-here").await;
+    assert_eq!(status, 404);
     assert_eq!(body["error"]["code"], "not_found");
 
     let r = client
@@ -147,14 +128,7 @@ async fn stats_report_percentiles_per_route() {
     for _ in 0..5 {
         client.get(server.url("/health/live")).send().await.unwrap();
     }
-    let stats: Value = client
-        .get(server.url("/v1/stats"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let (_, stats) = server.get_json("/v1/stats").await;
     let live = &stats["routes"]["/health/live"];
     assert_eq!(live["last_1000"]["count"], 5);
     assert_eq!(live["last_60s"]["count"], 5);
@@ -167,12 +141,7 @@ async fn stats_report_percentiles_per_route() {
 #[tokio::test]
 async fn openapi_lists_every_route() {
     let server = Server::start();
-    let doc: Value = reqwest::get(server.url("/openapi.json"))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let (_, doc) = server.get_json("/openapi.json").await;
     assert!(doc["openapi"].as_str().unwrap().starts_with('3'));
     for path in [
         "/health/live",
@@ -221,13 +190,8 @@ async fn readiness_is_503_with_a_json_error_until_every_model_is_warm() {
     .arg("--pool-size", "6");
     let server = Server::start_with(options);
     let client = reqwest::Client::new();
-    let r = client
-        .get(server.url("/health/ready"))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 503);
-    let body: Value = r.json().await.unwrap();
+    let (status, body) = server.get_json("/health/ready").await;
+    assert_eq!(status, 503);
     assert_eq!(body["error"]["code"], "not_ready");
     let r = client
         .get(server.url("/v2/health/ready"))
@@ -245,13 +209,6 @@ async fn readiness_is_503_with_a_json_error_until_every_model_is_warm() {
         200
     );
     server.wait_ready().await;
-    let models: Value = client
-        .get(server.url("/v1/models"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let (_, models) = server.get_json("/v1/models").await;
     assert_eq!(models["models"].as_array().unwrap().len(), 2);
 }

@@ -384,14 +384,7 @@ async fn rigs_are_registered_used_and_survive_a_restart() {
     assert_eq!(status, 200, "{out}");
     assert_points_recovered(&out);
 
-    let list: Value = client
-        .get(server.url("/v1/rigs"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let (_, list) = server.get_json("/v1/rigs").await;
     assert_eq!(list["rigs"][0]["id"], "studio-a");
     let r = client
         .put(server.url("/v1/rigs/..%2Fescape"))
@@ -451,12 +444,7 @@ async fn upose3d_runs_the_compiler_and_the_mle_and_reports_both_stages() {
         assert_points_within(&json!({"frames": [frame]}), 2.0);
         assert!(out["frames"][f]["covariance"][0].is_array());
     }
-    let stats: Value = reqwest::get(server.url("/v1/stats"))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let (_, stats) = server.get_json("/v1/stats").await;
     assert!(
         stats["stages"]["compiler"]["last_1000"]["count"]
             .as_u64()
@@ -482,4 +470,75 @@ async fn upose3d_without_a_compiler_model_is_422() {
     let (status, out) = post(&server, &request("upose3d")).await;
     assert_eq!(status, 422, "{out}");
     assert_eq!(out["error"]["field"], "options.method");
+}
+
+#[tokio::test]
+async fn rigs_are_imported_from_calibration_files() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    let toml =
+        std::fs::read(common::repo_root().join("tests/fixtures/calib/s00_Calib_qualisys.toml"))
+            .unwrap();
+    let r = client
+        .put(server.url("/v1/rigs/s00?format=pose2sim"))
+        .body(toml)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let rig: Value = r.json().await.unwrap();
+    assert_eq!(rig["cameras"].as_array().unwrap().len(), 4);
+    assert_eq!(rig["cameras"][0]["units"], "m");
+
+    let qca =
+        std::fs::read(common::repo_root().join("tests/fixtures/calib/s00_Calib.qca.txt")).unwrap();
+    let r = client
+        .put(server.url("/v1/rigs/s00-qca"))
+        .header("content-type", "application/xml")
+        .body(qca)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(
+        r.status(),
+        201,
+        "the content type selects the Qualisys importer"
+    );
+    let rig: Value = r.json().await.unwrap();
+    assert_eq!(rig["cameras"][0]["units"], "mm");
+
+    let intri = std::fs::read(common::repo_root().join("tests/fixtures/calib/easymocap_intri.yml"))
+        .unwrap();
+    let extri = std::fs::read(common::repo_root().join("tests/fixtures/calib/easymocap_extri.yml"))
+        .unwrap();
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "intri",
+            reqwest::multipart::Part::bytes(intri).file_name("intri.yml"),
+        )
+        .part(
+            "extri",
+            reqwest::multipart::Part::bytes(extri).file_name("extri.yml"),
+        );
+    let r = client
+        .put(server.url("/v1/rigs/easymocap?format=opencv"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201, "{}", r.text().await.unwrap());
+
+    let r = client
+        .put(server.url("/v1/rigs/broken?format=qualisys"))
+        .body("<not-a-calibration/>")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422);
+    let (_, list) = server.get_json("/v1/rigs").await;
+    assert_eq!(
+        list["rigs"].as_array().unwrap().len(),
+        3,
+        "a failed import stores nothing"
+    );
 }

@@ -138,6 +138,16 @@ impl Server {
         format!("{}{}", self.base, path)
     }
 
+    /// `GET path`: the status and the JSON body (`null` when the body is not JSON).
+    pub async fn get_json(&self, path: &str) -> (u16, serde_json::Value) {
+        let response = reqwest::get(self.url(path)).await.expect("GET");
+        let status = response.status().as_u16();
+        (
+            status,
+            response.json().await.unwrap_or(serde_json::Value::Null),
+        )
+    }
+
     /// Polls `/health/ready` until it answers 200.
     pub async fn wait_ready(&self) -> Duration {
         let started = Instant::now();
