@@ -8,4 +8,4 @@ cd "$here"
 
 scripts/setup-ort.sh
 cargo build --release --locked --bin upose3d
-exec target/release/upose3d serve --models models "$@"
+exec "${CARGO_TARGET_DIR:-target}/release/upose3d" serve --models models "$@"
