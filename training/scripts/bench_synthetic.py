@@ -489,6 +489,7 @@ def main(argv=None) -> int:
                 "null_fraction": float((mask & ~answered[m]).sum() / mask.sum()) if mask.any() else None,
                 "own_coverage": float(own.sum() / mask.sum()) if mask.any() else None,
                 "own_mpjpe_mm": stats(err[m][own]),
+                "covariance_calibration": covariance_calibration(X[m] - gt, C[m], own),
             }
         results[m].update({
             "null_joints": int((~answered[m]).sum()),
@@ -584,7 +585,7 @@ def main(argv=None) -> int:
     pred_path = args.bench.parent / f"{args.output.stem}.predictions.npz"
     np.savez_compressed(pred_path, gt_mm=gt, labels=labels, views_reported=views_reported,
                         sample_ids=np.array([s["id"] for s in samples]), joints=np.array(joints),
-                        **{f"X_{m}": X[m] for m in methods})  # fmt: skip
+                        **{f"X_{m}": X[m] for m in methods}, **{f"C_{m}": C[m] for m in methods})  # fmt: skip
 
     print(f"`{command}`\n")
     print(f"benchmark `{doc['benchmark']['file']}` sha256 {bench_sha[:16]}…, seed {gen['seed']}, {N} samples x {V} views, "
