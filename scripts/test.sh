@@ -11,6 +11,6 @@ scripts/setup-python.sh
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== cargo test (library, HTTP and golden-vector tests)"
-cargo test --all-targets --locked
+cargo test --all-targets --locked --no-fail-fast
 echo "== pytest (model toolkit)"
 .venv/bin/python -m pytest -q training/tests

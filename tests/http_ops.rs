@@ -182,7 +182,7 @@ fn a_missing_onnx_runtime_names_the_setup_command() {
 
 #[tokio::test]
 async fn readiness_is_503_with_a_json_error_until_every_model_is_warm() {
-    // The shipped BlazePose models with many sessions take a while to load and warm up.
+    // The shipped models with many sessions take a while to load and warm up.
     let options = common::ServerOptions {
         models: Some(common::repo_root().join("models")),
         ..Default::default()
@@ -210,5 +210,15 @@ async fn readiness_is_503_with_a_json_error_until_every_model_is_warm() {
     );
     server.wait_ready().await;
     let (_, models) = server.get_json("/v1/models").await;
-    assert_eq!(models["models"].as_array().unwrap().len(), 2);
+    let kinds: Vec<&str> = models["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["metadata"]["kind"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        kinds,
+        ["detector", "estimator2d", "compiler"],
+        "the shipped BlazePose pair and the compiler"
+    );
 }

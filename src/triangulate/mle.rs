@@ -317,9 +317,19 @@ fn solve_newton(
             .solve(&(-current.gradient));
         let mut scale = 1.0;
         let mut accepted = None;
-        for _ in 0..NEWTON_BACKTRACKS {
+        for attempt in 0..NEWTON_BACKTRACKS {
             let candidate = point + step * scale;
-            if problem.value(&candidate) <= current.value {
+            // The full step is nearly always taken: evaluate it completely at once;
+            // shortened steps are first checked on the objective alone.
+            if attempt == 0 {
+                if let Some(evaluation) = problem
+                    .evaluate(&candidate)
+                    .filter(|e| e.value <= current.value)
+                {
+                    accepted = Some((candidate, evaluation));
+                    break;
+                }
+            } else if problem.value(&candidate) <= current.value {
                 accepted = problem
                     .evaluate(&candidate)
                     .map(|evaluation| (candidate, evaluation));
