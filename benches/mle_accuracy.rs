@@ -108,7 +108,7 @@ fn mle(
     init: Vector3<f64>,
     model: &ResidualModel,
 ) -> Option<Vector3<f64>> {
-    mle_with(cameras, s, init, model, Solver3d::Lbfgs).map(|(point, _)| point)
+    mle_with(cameras, s, init, model, Solver3d::default()).map(|(point, _)| point)
 }
 
 fn mle_with(

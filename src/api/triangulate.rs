@@ -11,14 +11,14 @@ use axum::Json;
 
 use super::error::{ApiError, ApiJson, ErrorBody};
 use super::types::{
-    Density, FrameOutput, Method, TriangulateOptions, TriangulateRequest, TriangulateResponse,
-    ViewInput,
+    Density, FrameOutput, Method, Solver, TriangulateOptions, TriangulateRequest,
+    TriangulateResponse, ViewInput,
 };
 use super::AppState;
 use crate::camera::{cameras_from_specs, Camera, CameraSpec};
 use crate::density::{ResidualModel, DEFAULT_STUDENT_DOF, RLE_LAPLACE_SCALE};
 use crate::triangulate::mle::{
-    mle_clip, sigma_from_score, CompilerBranch, MleEstimate, MleParams, ViewKeypoints,
+    mle_clip, sigma_from_score, CompilerBranch, MleEstimate, MleParams, Solver3d, ViewKeypoints,
     DEFAULT_SIGMA_PX,
 };
 use crate::triangulate::{
@@ -43,6 +43,8 @@ pub struct Clip {
     pub joints: Vec<String>,
     /// `[frame][view in camera order]`: keypoints and sigma per joint.
     pub frames: Vec<Vec<ViewKeypoints>>,
+    /// The 3D refinement of `mle` and `upose3d`.
+    pub solver: Solver3d,
 }
 
 impl Clip {
@@ -198,7 +200,10 @@ fn run_solver(
                 .collect())
         }
         Solve::Mle(model) => {
-            let params = MleParams::for_units(&clip.units);
+            let params = MleParams {
+                solver: clip.solver,
+                ..MleParams::for_units(&clip.units)
+            };
             let estimates = mle_clip(&clip.cameras, &clip.frames, model, None, min_views, &params);
             Ok(estimates
                 .iter()
@@ -206,7 +211,10 @@ fn run_solver(
                 .collect())
         }
         Solve::Upose3d { max_sigma_3d } => {
-            let params = MleParams::for_units(&clip.units);
+            let params = MleParams {
+                solver: clip.solver,
+                ..MleParams::for_units(&clip.units)
+            };
             let image = ResidualModel::StudentT {
                 dof: DEFAULT_STUDENT_DOF,
             };
@@ -387,11 +395,16 @@ pub fn validate(specs: Vec<CameraSpec>, request: &TriangulateRequest) -> Result<
         .enumerate()
         .map(|(f, frame)| frame_observations(&cameras, &request.joints, &frame.views, f, threshold))
         .collect::<Result<Vec<_>, _>>()?;
+    let solver = match request.options.solver.unwrap_or_default() {
+        Solver::Newton => Solver3d::Newton,
+        Solver::Lbfgs => Solver3d::Lbfgs,
+    };
     Ok(Clip {
         cameras,
         units,
         joints: request.joints.clone(),
         frames,
+        solver,
     })
 }
 

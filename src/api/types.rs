@@ -48,6 +48,17 @@ pub enum Density {
     Gaussian,
 }
 
+/// The 3D refinement of `mle` and `upose3d`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Solver {
+    /// Damped Newton on the analytic curvature (default).
+    #[default]
+    Newton,
+    /// argmin's L-BFGS.
+    Lbfgs,
+}
+
 /// `options` of a triangulation request; every field is optional.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -66,6 +77,9 @@ pub struct TriangulateOptions {
     /// `mle`: the density of a keypoint given its sigma (default `student`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub density: Option<Density>,
+    /// `mle`, `upose3d`: the 3D refinement (default `newton`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub solver: Option<Solver>,
     /// upose3d: a joint whose largest 3D standard deviation exceeds this (rig units) is null.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_sigma_3d: Option<f64>,

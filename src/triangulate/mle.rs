@@ -1,8 +1,8 @@
 //! Maximum-likelihood triangulation of one joint (UPose3D Eq. 1): minimize
 //! `Σ −log P(π_i(U))` over the 3D point `U`, summing views and branches — the image
 //! branch at the full distorted projection, the compiler branch at the undistorted
-//! projection. Initialized by the weighted DLT, refined by argmin's L-BFGS (default)
-//! or a damped Newton method on the analytic Gauss-Newton curvature; reports `U`, its
+//! projection. Initialized by the weighted DLT, refined by a damped Newton method on
+//! the analytic Gauss-Newton curvature (default) or argmin's L-BFGS; reports `U`, its
 //! covariance (inverse curvature at the optimum), reprojection errors, and which
 //! views the solution discounted.
 
@@ -49,12 +49,16 @@ pub struct MleObservation {
     pub density: KeypointDensity,
 }
 
+/// The refinement after the DLT start. Newton is the default: on the analytic
+/// curvature it needs fewer evaluations than L-BFGS's line searches (0.44 vs 4.6 ms
+/// for 17 joints × 4 views × 2 branches, `benches/mle.rs`) at the same optimum.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Solver3d {
-    /// argmin's L-BFGS with a Moré-Thuente line search.
-    #[default]
+    /// argmin's L-BFGS with a Moré-Thuente line search, whitened by the curvature at
+    /// the start.
     Lbfgs,
-    /// Damped Newton on the Gauss-Newton curvature, with backtracking.
+    /// Damped Newton / IRLS on the Gauss-Newton curvature, with backtracking.
+    #[default]
     Newton,
 }
 
@@ -87,7 +91,7 @@ impl Default for MleParams {
         Self {
             tolerance: DEFAULT_TOLERANCE_MM,
             max_iterations: DEFAULT_MAX_ITERATIONS,
-            solver: Solver3d::Lbfgs,
+            solver: Solver3d::Newton,
         }
     }
 }
