@@ -66,6 +66,12 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
+
+
+def portable_paths(text: str) -> str:
+    """Results name files relative to the repository (and `../shared`), temp dirs as `<tmp>`."""
+    text = text.replace(str(REPO) + "/", "").replace(str(REPO.parent / "shared") + "/", "../shared/")
+    return re.sub(r"/tmp/[A-Za-z0-9_.-]+", "<tmp>", text)
 sys.path.insert(0, str(REPO / "training"))
 
 from upose3d_train import camera as cam_mod  # noqa: E402
@@ -580,7 +586,7 @@ def main(argv=None) -> int:
         "models": models_doc,
     }
     args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(doc, indent=1) + "\n")
+    args.output.write_text(portable_paths(json.dumps(doc, indent=1)) + "\n")
     # Raw predictions for later analysis (git-ignored cache, beside the benchmark file).
     pred_path = args.bench.parent / f"{args.output.stem}.predictions.npz"
     np.savez_compressed(pred_path, gt_mm=gt, labels=labels, views_reported=views_reported,

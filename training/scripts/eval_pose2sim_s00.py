@@ -27,7 +27,7 @@ it checks the answer against the server's own objective: the share of joints ret
 bit-identical to the DLT start, and how much a local descent from the answer still
 lowers the negative log-likelihood (a converged MLE leaves ~0).
 
-Data: /work/shared/data/video/pose2sim-s00 (Pose2Sim demo, BSD-3-Clause). Run from the
+Data: ../shared/data/video/pose2sim-s00 (Pose2Sim demo, BSD-3-Clause). Run from the
 repository root (the binary must be built: ``cargo build --release --bin upose3d``)::
 
     .venv/bin/python training/scripts/eval_pose2sim_s00.py
@@ -73,7 +73,13 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
-DEFAULT_DATA = Path("/work/shared/data/video/pose2sim-s00")
+
+
+def portable_paths(text: str) -> str:
+    """Results name files relative to the repository (and `../shared`), temp dirs as `<tmp>`."""
+    text = text.replace(str(REPO) + "/", "").replace(str(REPO.parent / "shared") + "/", "../shared/")
+    return re.sub(r"/tmp/[A-Za-z0-9_.-]+", "<tmp>", text)
+DEFAULT_DATA = REPO.parent / "shared" / "data" / "video" / "pose2sim-s00"
 TRIAL = "S00_P00_T01_BalancingTrial"
 DEFAULT_OUTPUT = REPO / "docs" / "benchmarks" / "pose2sim_s00_triangulate.json"
 RIG_ID = "s00"
@@ -988,7 +994,7 @@ def main() -> int:
         "models": models_doc,
     }
     args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(doc, indent=1) + "\n")
+    args.output.write_text(portable_paths(json.dumps(doc, indent=1)) + "\n")
 
     # ---------------- Markdown
     print(f"`{command}`\n")
