@@ -114,7 +114,7 @@ fn proto_names_every_wire_field() {
         );
     }
     // Maps (timing_ms) carry free keys, not fields.
-    for free in ["total", "triangulate"] {
+    for free in ["total", "dlt"] {
         used.remove(free);
     }
     let missing: Vec<_> = used.difference(&fields).collect();
