@@ -229,7 +229,15 @@ impl RealNvp {
 
     /// `log G(y)` (docs/flow.md).
     pub fn log_density(&self, y: &Vector2<f64>) -> f64 {
-        self.log_density_and_gradient(y).0
+        let mut scratch = Scratch::new(self.hidden);
+        let mut z = [y.x, y.y];
+        let mut log_det = 0.0;
+        for layer in self.layers.iter().rev() {
+            let (next, s_sum) = self.couple(layer, &z, &mut scratch);
+            z = next;
+            log_det -= s_sum;
+        }
+        -0.5 * (z[0] * z[0] + z[1] * z[1]) - LOG_TWO_PI + log_det
     }
 
     /// `log G(y)` and `∇_y log G(y)`, by reverse-mode differentiation through the couplings.
