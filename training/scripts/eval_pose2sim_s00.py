@@ -58,13 +58,11 @@ import itertools
 import json
 import os
 import platform
-import queue
 import re
 import shlex
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 import urllib.error
 import urllib.request
@@ -73,6 +71,8 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "training"))
+from upose3d_train.serving import start_server  # noqa: E402
 
 
 def portable_paths(text: str) -> str:
@@ -402,35 +402,6 @@ class Http:
         except json.JSONDecodeError:
             doc = raw.decode(errors="replace")
         return status, doc, headers, elapsed
-
-
-def start_server(binary: Path, models: Path, data_dir: Path, rayon_threads: int):
-    env = dict(os.environ)
-    env["RAYON_NUM_THREADS"] = str(rayon_threads)
-    cmd = [str(binary), "serve", "--port", "0", "--models", str(models), "--data-dir", str(data_dir)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=REPO)
-    lines: queue.Queue[str] = queue.Queue()
-    log: list[str] = []
-
-    def pump():
-        for line in proc.stdout:
-            log.append(line.rstrip())
-            lines.put(line)
-
-    threading.Thread(target=pump, daemon=True).start()
-    deadline = time.time() + 60
-    while time.time() < deadline:
-        try:
-            line = lines.get(timeout=0.5)
-        except queue.Empty:
-            if proc.poll() is not None:
-                raise RuntimeError("server exited:\n" + "\n".join(log))
-            continue
-        m = re.search(r"listening on (http://\S+)", line)
-        if m:
-            return proc, m.group(1), log, cmd
-    proc.kill()
-    raise RuntimeError("server did not log 'listening on' in 60 s:\n" + "\n".join(log))
 
 
 def wait_ready(http: Http, seconds: float = 60) -> int:

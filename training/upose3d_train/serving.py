@@ -1,0 +1,50 @@
+"""Starting the upose3d server from the toolkit's benchmark scripts.
+
+Owns: launching ``upose3d serve`` on an ephemeral port and returning its base URL
+from the "listening on http://ADDR" log line. The scripts in ``training/scripts``
+share it.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import re
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+from . import paths
+
+LISTEN_PATTERN = re.compile(r"listening on (http://\S+)")
+DEFAULT_START_SECONDS = 120.0
+
+
+def start_server(binary: Path, models: Path, data_dir: Path, rayon_threads: int, seconds: float = DEFAULT_START_SECONDS):
+    """``(process, base_url, log_lines, command)``; raises if the server exits or stays silent."""
+    env = dict(os.environ, RAYON_NUM_THREADS=str(rayon_threads))
+    cmd = [str(binary), "serve", "--port", "0", "--models", str(models), "--data-dir", str(data_dir)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=paths.REPO_ROOT)
+    lines: queue.Queue[str] = queue.Queue()
+    log: list[str] = []
+
+    def pump():
+        for line in proc.stdout:
+            log.append(line.rstrip())
+            lines.put(line)
+
+    threading.Thread(target=pump, daemon=True).start()
+    deadline = time.time() + seconds
+    while time.time() < deadline:
+        try:
+            line = lines.get(timeout=0.5)
+        except queue.Empty:
+            if proc.poll() is not None:
+                raise RuntimeError("server exited:\n" + "\n".join(log))
+            continue
+        match = LISTEN_PATTERN.search(line)
+        if match:
+            return proc, match.group(1), log, cmd
+    proc.kill()
+    raise RuntimeError(f"server did not log 'listening on' in {seconds:.0f} s:\n" + "\n".join(log))
