@@ -11,6 +11,7 @@ pub mod camera;
 pub mod compiler;
 pub mod config;
 pub mod density;
+pub mod estimator;
 pub mod models;
 pub mod rigs;
 pub mod runtime;
