@@ -57,8 +57,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -71,7 +69,7 @@ def portable_paths(text: str) -> str:
     text = text.replace(str(REPO) + "/", "").replace(str(REPO.parent / "shared") + "/", "../shared/")
     return re.sub(r"/tmp/[A-Za-z0-9_.-]+", "<tmp>", text)
 sys.path.insert(0, str(REPO / "training"))
-from upose3d_train.serving import start_server  # noqa: E402
+from upose3d_train.serving import Http, start_server  # noqa: E402
 
 from upose3d_train import camera as cam_mod  # noqa: E402
 from upose3d_train import mocap, paths, skeleton, synth  # noqa: E402
@@ -170,29 +168,6 @@ def git(args: list[str]) -> str:
 
 
 # ---------------------------------------------------------------- server
-
-
-class Http:
-    def __init__(self, base: str, timeout: float = 120.0):
-        self.base = base.rstrip("/")
-        self.timeout = timeout
-
-    def call(self, method: str, path: str, body: bytes | None = None):
-        req = urllib.request.Request(self.base + path, data=body, method=method)
-        if body is not None:
-            req.add_header("content-type", "application/json")
-        started = time.perf_counter()
-        try:
-            with urllib.request.urlopen(req, timeout=self.timeout) as resp:
-                status, raw, headers = resp.status, resp.read(), dict(resp.headers)
-        except urllib.error.HTTPError as e:
-            status, raw, headers = e.code, e.read(), dict(e.headers)
-        elapsed = (time.perf_counter() - started) * 1e3
-        try:
-            doc = json.loads(raw) if raw else None
-        except json.JSONDecodeError:
-            doc = raw.decode(errors="replace")
-        return status, doc, headers, elapsed
 
 
 def wait_ready(http: Http, proc, seconds: float = 300) -> int | None:

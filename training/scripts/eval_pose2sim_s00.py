@@ -64,15 +64,13 @@ import subprocess
 import sys
 import tempfile
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "training"))
-from upose3d_train.serving import start_server  # noqa: E402
+from upose3d_train.serving import Http, start_server  # noqa: E402
 
 
 def portable_paths(text: str) -> str:
@@ -379,29 +377,6 @@ def local_dlt_error(cams: list[Cam], kp: np.ndarray, min_score: float = 0.3) -> 
 
 
 # ---------------------------------------------------------------- HTTP
-
-
-class Http:
-    def __init__(self, base: str, timeout: float = 120.0):
-        self.base = base.rstrip("/")
-        self.timeout = timeout
-
-    def call(self, method: str, path: str, body: bytes | None = None, ctype: str | None = None):
-        req = urllib.request.Request(self.base + path, data=body, method=method)
-        if ctype:
-            req.add_header("content-type", ctype)
-        started = time.perf_counter()
-        try:
-            with urllib.request.urlopen(req, timeout=self.timeout) as resp:
-                status, raw, headers = resp.status, resp.read(), dict(resp.headers)
-        except urllib.error.HTTPError as e:
-            status, raw, headers = e.code, e.read(), dict(e.headers)
-        elapsed = (time.perf_counter() - started) * 1e3
-        try:
-            doc = json.loads(raw) if raw else None
-        except json.JSONDecodeError:
-            doc = raw.decode(errors="replace")
-        return status, doc, headers, elapsed
 
 
 def wait_ready(http: Http, seconds: float = 60) -> int:

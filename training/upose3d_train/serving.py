@@ -1,18 +1,21 @@
 """Starting the upose3d server from the toolkit's benchmark scripts.
 
 Owns: launching ``upose3d serve`` on an ephemeral port and returning its base URL
-from the "listening on http://ADDR" log line. The scripts in ``training/scripts``
-share it.
+from the "listening on http://ADDR" log line, and a small JSON-over-HTTP client. The
+scripts in ``training/scripts`` share them.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import re
 import subprocess
 import threading
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 from . import paths
@@ -48,3 +51,28 @@ def start_server(binary: Path, models: Path, data_dir: Path, rayon_threads: int,
             return proc, match.group(1), log, cmd
     proc.kill()
     raise RuntimeError(f"server did not log 'listening on' in {seconds:.0f} s:\n" + "\n".join(log))
+
+
+class Http:
+    """Calls the server; every call returns ``(status, json_or_text, headers, ms)``."""
+
+    def __init__(self, base: str, timeout: float = 120.0):
+        self.base = base.rstrip("/")
+        self.timeout = timeout
+
+    def call(self, method: str, path: str, body: bytes | None = None, ctype: str | None = "application/json"):
+        req = urllib.request.Request(self.base + path, data=body, method=method)
+        if body is not None and ctype:
+            req.add_header("content-type", ctype)
+        started = time.perf_counter()
+        try:
+            with urllib.request.urlopen(req, timeout=self.timeout) as resp:
+                status, raw, headers = resp.status, resp.read(), dict(resp.headers)
+        except urllib.error.HTTPError as e:
+            status, raw, headers = e.code, e.read(), dict(e.headers)
+        elapsed = (time.perf_counter() - started) * 1e3
+        try:
+            doc = json.loads(raw) if raw else None
+        except json.JSONDecodeError:
+            doc = raw.decode(errors="replace")
+        return status, doc, headers, elapsed
