@@ -134,7 +134,7 @@ impl Compiler {
                     )
                 })
                 .collect::<Result<Vec<_>, _>>()?;
-            let (points, mask) = stack(&clouds);
+            let (points, mask) = stack(&clouds, &self.model.name)?;
             let outputs = self
                 .model
                 .pool
@@ -212,15 +212,20 @@ impl Compiler {
 }
 
 /// Stacks per-window clouds `[V, T, J, V, F]` into one batch `[B·V, T, J, V, F]`.
-fn stack(clouds: &[crate::triangulate::PointClouds]) -> (Array5<f32>, Array4<f32>) {
+fn stack(
+    clouds: &[crate::triangulate::PointClouds],
+    model: &str,
+) -> Result<(Array5<f32>, Array4<f32>), CompilerError> {
+    let fail = |e: ndarray::ShapeError| CompilerError::Model {
+        model: model.to_string(),
+        message: format!("stacking windows: {e}"),
+    };
     let points: Vec<_> = clouds.iter().map(|c| c.points.view()).collect();
     let masks: Vec<_> = clouds.iter().map(|c| c.mask.view()).collect();
-    // Shapes agree by construction (same cameras, window and joints).
-    let points =
-        ndarray::concatenate(Axis(0), &points).unwrap_or_else(|_| Array5::zeros((0, 0, 0, 0, 0)));
-    let mask =
-        ndarray::concatenate(Axis(0), &masks).unwrap_or_else(|_| Array4::zeros((0, 0, 0, 0)));
-    (points, mask)
+    Ok((
+        ndarray::concatenate(Axis(0), &points).map_err(fail)?,
+        ndarray::concatenate(Axis(0), &masks).map_err(fail)?,
+    ))
 }
 
 /// The named output as `[B, T, J, 2]`, checked against the shape the inputs imply.
