@@ -16,5 +16,6 @@ pub mod models;
 pub mod rigs;
 pub mod runtime;
 pub mod server;
+pub mod take;
 pub mod telemetry;
 pub mod triangulate;

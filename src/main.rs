@@ -1,8 +1,25 @@
-//! The `upose3d` binary: `serve` runs the HTTP server.
+//! The `upose3d` binary: `serve` runs the HTTP server; `run` processes a
+//! recorded take offline (videos or image sequences plus a calibration file).
 
-use clap::{Parser, Subcommand};
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
 
+use anyhow::{bail, Context};
+use clap::{Args, Parser, Subcommand};
+
+use upose3d::api::types::{Method, TriangulateOptions};
+use upose3d::api::{AppState, Limits, LoadedModels};
+use upose3d::calib::{self, CalibFormat};
+use upose3d::camera::cameras_from_specs;
+use upose3d::compiler::Compiler;
 use upose3d::config::ServeConfig;
+use upose3d::estimator::BlazePose;
+use upose3d::models::{ModelRegistry, RegistryOptions};
+use upose3d::rigs::RigStore;
+use upose3d::runtime::{init_ort, locate_ort_library};
+use upose3d::take::{self, FrameReader, FrameSource, TrcAxes};
 use upose3d::telemetry::init_logging;
 
 #[derive(Parser)]
@@ -21,18 +38,241 @@ enum Command {
     /// Run the HTTP inference server (a flag given twice: the last one wins).
     #[command(args_override_self = true)]
     Serve(ServeConfig),
+    /// Process a recorded take: one video or image folder per camera plus a
+    /// calibration file in; `<name>.json` and `<name>.trc` out.
+    Run(RunArgs),
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// Folder with one video (mp4, avi, mov, mkv, webm) or image folder per camera;
+    /// matched to the calibration's cameras by name, by name without separators,
+    /// or by the number in the name (cam_01 ↔ cam01.mp4).
+    #[arg(long)]
+    input: PathBuf,
+    /// Calibration file: any format `PUT /v1/rigs` reads.
+    #[arg(long)]
+    calibration: PathBuf,
+    /// Calibration format (native, pose2sim, anipose, qualisys, easymocap, opencv, panoptic); guessed when absent.
+    #[arg(long)]
+    format: Option<String>,
+    /// Output folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// Output file stem (default: the input folder's name).
+    #[arg(long)]
+    name: Option<String>,
+    #[arg(long, default_value = "models")]
+    models: PathBuf,
+    #[arg(long, value_enum, default_value_t = Method::Upose3d)]
+    method: Method,
+    /// Frame rate for the TRC file (default: the first video's, else 30).
+    #[arg(long)]
+    fps: Option<f64>,
+    /// Stop after this many frames.
+    #[arg(long)]
+    max_frames: Option<usize>,
+    #[arg(long, value_enum, default_value_t = TrcAxes::Opensim)]
+    trc_axes: TrcAxes,
+    /// Path of libonnxruntime.so.1.31.1 (else UPOSE3D_ORT_LIB, ORT_DYLIB_PATH, third_party/onnxruntime).
+    #[arg(long, env = "UPOSE3D_ORT_LIB")]
+    ort_lib: Option<PathBuf>,
+    /// Intra-op threads per ONNX Runtime session.
+    #[arg(long, default_value_t = 2)]
+    intra_threads: usize,
 }
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
     match cli.command {
         Command::Serve(config) => {
             init_logging(config.log_format);
-            let runtime = tokio::runtime::Builder::new_multi_thread()
-                .enable_all()
-                .build()?;
             runtime.block_on(upose3d::server::serve(config))?;
         }
+        Command::Run(args) => runtime.block_on(run(args))?,
     }
     Ok(())
+}
+
+async fn run(args: RunArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let bytes = std::fs::read(&args.calibration)
+        .with_context(|| format!("reading {}", args.calibration.display()))?;
+    let file_name = args
+        .calibration
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let format = match &args.format {
+        Some(name) => CalibFormat::from_name(name)?,
+        None => CalibFormat::guess(&file_name, &bytes)
+            .context("cannot tell the calibration format; give --format")?,
+    };
+    let specs = calib::import(format, &[(file_name.as_str(), bytes.as_slice())])?;
+    let cameras = cameras_from_specs(&specs)?;
+    let sources = take::match_sources(&args.input, &cameras)?;
+    for (camera, source) in cameras.iter().zip(&sources) {
+        let what = match source {
+            FrameSource::Video(p) => p.display().to_string(),
+            FrameSource::Images(p) => format!("{} images", p.len()),
+        };
+        eprintln!("  {} ← {what}", camera.name());
+    }
+
+    let library = locate_ort_library(args.ort_lib.as_deref())?;
+    let environment = init_ort(&library)?;
+    let load_started = Instant::now();
+    let registry = ModelRegistry::load_dir(
+        &environment,
+        &args.models,
+        &RegistryOptions {
+            intra_threads: args.intra_threads,
+            pool_size: 1,
+        },
+    )?;
+    let compiler = Compiler::from_registry(&registry)?;
+    let blazepose = BlazePose::from_registry(&registry)?;
+    if blazepose.is_none() {
+        bail!(
+            "{} has no BlazePose detector and landmark model",
+            args.models.display()
+        );
+    }
+    let data = tempfile_dir()?;
+    let state = AppState::new(
+        Limits {
+            max_body_bytes: 0,
+            max_concurrent: 1,
+            request_timeout: Duration::from_secs(3600),
+        },
+        RigStore::open(&data)?,
+    );
+    state.set_models(LoadedModels {
+        registry,
+        compiler,
+        blazepose,
+    });
+    let blazepose = state
+        .blazepose()
+        .flatten()
+        .cloned()
+        .context("the BlazePose models did not load")?;
+    let mut timing_s = BTreeMap::new();
+    timing_s.insert(
+        "load_models".to_string(),
+        load_started.elapsed().as_secs_f64(),
+    );
+
+    let total = sources.iter().find_map(|s| match s {
+        FrameSource::Video(p) => take::ffprobe_frames(p),
+        FrameSource::Images(p) => Some(p.len()),
+    });
+    let total = match (total, args.max_frames) {
+        (Some(t), Some(m)) => Some(t.min(m)),
+        (t, m) => t.or(m),
+    };
+    let frame_rate = args
+        .fps
+        .or_else(|| {
+            sources.iter().find_map(|s| match s {
+                FrameSource::Video(p) => take::ffprobe_rate(p),
+                FrameSource::Images(_) => None,
+            })
+        })
+        .unwrap_or(30.0);
+    let mut readers = sources
+        .iter()
+        .map(FrameReader::open)
+        .collect::<Result<Vec<_>, _>>()?;
+    let two_d_started = Instant::now();
+    let frames_2d = take::estimate_take_2d(&blazepose, &mut readers, args.max_frames, |done| {
+        progress(done, total, two_d_started.elapsed().as_secs_f64())
+    })
+    .await?;
+    eprintln!();
+    drop(readers);
+    if frames_2d.is_empty() {
+        bail!("no frame was read from {}", args.input.display());
+    }
+    timing_s.insert(
+        "estimate_2d".to_string(),
+        two_d_started.elapsed().as_secs_f64(),
+    );
+
+    let name = args.name.clone().unwrap_or_else(|| {
+        args.input
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "take".into())
+    });
+    let options = TriangulateOptions {
+        method: args.method,
+        ..Default::default()
+    };
+    let output = take::solve_and_write(
+        &state,
+        &specs,
+        &blazepose,
+        frames_2d,
+        &options,
+        frame_rate,
+        &args.out,
+        &name,
+        args.trc_axes,
+        timing_s,
+    )
+    .await?;
+    let joints = output.joints.len();
+    let answered: usize = output
+        .frames
+        .iter()
+        .map(|f| f.keypoints3d.iter().filter(|p| p.is_some()).count())
+        .sum();
+    let errors: Vec<f64> = output
+        .frames
+        .iter()
+        .flat_map(|f| f.reprojection_error_px.iter().flatten().copied())
+        .collect();
+    let mean_error = errors.iter().sum::<f64>() / errors.len().max(1) as f64;
+    eprintln!(
+        "{} frames, {joints} joints, {:.1} % of joint positions answered, mean reprojection error {mean_error:.2} px, {:.1} s in all",
+        output.frames.len(),
+        100.0 * answered as f64 / (output.frames.len() * joints).max(1) as f64,
+        started.elapsed().as_secs_f64()
+    );
+    eprintln!(
+        "wrote {} and {}",
+        args.out.join(format!("{name}.json")).display(),
+        args.out.join(format!("{name}.trc")).display()
+    );
+    Ok(())
+}
+
+/// A scratch folder for the (unused) rig store of an offline run.
+fn tempfile_dir() -> anyhow::Result<PathBuf> {
+    let dir = std::env::temp_dir().join(format!("upose3d-run-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    Ok(dir)
+}
+
+fn progress(done: usize, total: Option<usize>, seconds: f64) {
+    const WIDTH: usize = 30;
+    let rate = done as f64 / seconds.max(1e-9);
+    let line = match total {
+        Some(total) if total > 0 => {
+            let filled = (WIDTH * done.min(total)) / total;
+            format!(
+                "\r  2D [{}{}] {done}/{total} frames, {rate:.1} frames/s",
+                "#".repeat(filled),
+                " ".repeat(WIDTH - filled)
+            )
+        }
+        _ => format!("\r  2D {done} frames, {rate:.1} frames/s"),
+    };
+    let mut err = std::io::stderr();
+    let _ = err.write_all(line.as_bytes());
+    let _ = err.flush();
 }

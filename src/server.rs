@@ -10,9 +10,10 @@ use thiserror::Error;
 use tokio::net::TcpListener;
 use tokio::sync::{oneshot, Notify};
 
-use crate::api::{self, AppState, Limits};
+use crate::api::{self, AppState, Limits, LoadedModels};
 use crate::compiler::{Compiler, CompilerError};
 use crate::config::ServeConfig;
+use crate::estimator::{BlazePose, EstimatorError};
 use crate::models::{ModelError, ModelRegistry, RegistryOptions};
 use crate::rigs::{RigError, RigStore};
 use crate::runtime::{init_ort, locate_ort_library, RuntimeError};
@@ -29,6 +30,8 @@ pub enum ServerError {
     Rigs(#[from] RigError),
     #[error("pose compiler: {0}")]
     Compiler(#[from] CompilerError),
+    #[error("2D estimator: {0}")]
+    Estimator(#[from] EstimatorError),
     #[error("model loading failed: {0}")]
     Models(#[from] ModelError),
     #[error("the model loader stopped unexpectedly: {message}")]
@@ -109,19 +112,32 @@ fn spawn_model_loader(
         let loaded = tokio::task::spawn_blocking(move || {
             let registry = ModelRegistry::load_dir(&environment, &dir, &options)?;
             let compiler = Compiler::from_registry(&registry)?;
-            Ok::<_, ServerError>((registry, compiler))
+            let blazepose = BlazePose::from_registry(&registry)?;
+            Ok::<_, ServerError>(LoadedModels {
+                registry,
+                compiler,
+                blazepose,
+            })
         })
         .await;
         match loaded {
-            Ok(Ok((registry, compiler))) => {
+            Ok(Ok(models)) => {
                 tracing::info!(
-                    models = registry.len(),
+                    models = models.registry.len(),
                     "all models loaded and warmed up; ready"
                 );
-                if let Some(compiler) = &compiler {
+                if let Some(compiler) = &models.compiler {
                     tracing::info!(model = %compiler.model.name, window = compiler.window, "pose compiler ready");
                 }
-                state.set_models(registry, compiler);
+                if let Some(bp) = &models.blazepose {
+                    tracing::info!(
+                        detector = %bp.detector.name,
+                        landmark = %bp.landmark.name,
+                        sigma_calibrated = bp.sigma_calibrated,
+                        "BlazePose 2D estimator ready"
+                    );
+                }
+                state.set_models(models);
             }
             Ok(Err(e)) => {
                 tracing::error!(error = %e, "model loading failed; shutting down");

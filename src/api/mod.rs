@@ -7,6 +7,7 @@ pub mod error;
 mod middleware;
 pub mod openapi;
 pub mod ops;
+pub mod poses;
 pub mod rigs;
 pub mod triangulate;
 pub mod types;
@@ -28,6 +29,7 @@ use tower_http::request_id::{
 use tower_http::trace::TraceLayer;
 
 use crate::compiler::Compiler;
+use crate::estimator::BlazePose;
 use crate::models::ModelRegistry;
 use crate::rigs::RigStore;
 use crate::telemetry::Telemetry;
@@ -52,6 +54,14 @@ pub struct AppState {
     limiter: Arc<Semaphore>,
     registry: OnceLock<Arc<ModelRegistry>>,
     compiler: OnceLock<Option<Arc<Compiler>>>,
+    blazepose: OnceLock<Option<Arc<BlazePose>>>,
+}
+
+/// Everything the model loader hands over when the service becomes ready.
+pub struct LoadedModels {
+    pub registry: ModelRegistry,
+    pub compiler: Option<Compiler>,
+    pub blazepose: Option<BlazePose>,
 }
 
 impl AppState {
@@ -64,13 +74,22 @@ impl AppState {
             limiter,
             registry: OnceLock::new(),
             compiler: OnceLock::new(),
+            blazepose: OnceLock::new(),
         }
     }
 
-    /// Marks the service ready with its loaded models and compiler (once).
-    pub fn set_models(&self, registry: ModelRegistry, compiler: Option<Compiler>) {
-        let _ = self.compiler.set(compiler.map(Arc::new));
-        let _ = self.registry.set(Arc::new(registry));
+    /// Marks the service ready with its loaded models (once).
+    pub fn set_models(&self, models: LoadedModels) {
+        let _ = self.compiler.set(models.compiler.map(Arc::new));
+        let _ = self.blazepose.set(models.blazepose.map(Arc::new));
+        let _ = self.registry.set(Arc::new(models.registry));
+    }
+
+    /// The BlazePose 2D stack: `None` while loading, `Some(None)` when not loaded.
+    pub fn blazepose(&self) -> Option<Option<&Arc<BlazePose>>> {
+        self.registry
+            .get()
+            .map(|_| self.blazepose.get().and_then(Option::as_ref))
     }
 
     /// The pose compiler: `None` while loading, `Some(None)` when no compiler is loaded.
@@ -90,6 +109,7 @@ impl AppState {
 fn work_routes(state: &Arc<AppState>) -> Router<Arc<AppState>> {
     Router::new()
         .route("/v1/triangulate", post(triangulate::triangulate))
+        .route("/v1/poses", post(poses::poses))
         .route("/v1/rigs", get(rigs::list_rigs))
         .route(
             "/v1/rigs/{id}",

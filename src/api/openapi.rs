@@ -5,14 +5,14 @@ use axum::Json;
 use utoipa::OpenApi;
 
 use super::error::{ErrorBody, ErrorDetail};
-use super::{ops, rigs, triangulate};
+use super::{ops, poses, rigs, triangulate};
 
 #[derive(OpenApi)]
 #[openapi(
     info(title = "upose3d", description = "Multi-view 3D human pose estimation with uncertainty (UPose3D)."),
     paths(
         ops::live, ops::ready, ops::v2_live, ops::v2_ready, ops::metrics, ops::stats, ops::models,
-        openapi_json, triangulate::triangulate,
+        openapi_json, triangulate::triangulate, poses::poses,
         rigs::put_rig, rigs::get_rig, rigs::delete_rig, rigs::list_rigs,
     ),
     components(schemas(ErrorBody, ErrorDetail, ops::HealthBody)),

@@ -73,11 +73,40 @@ pub async fn v2_ready(state: State<Arc<AppState>>) -> Result<Json<HealthBody>, A
 /// Prometheus metrics in the text exposition format.
 #[utoipa::path(get, path = "/metrics", tag = "ops", responses((status = 200, description = "Prometheus text", content_type = "text/plain")))]
 pub async fn metrics(State(state): State<Arc<AppState>>) -> Response {
-    (
-        [(header::CONTENT_TYPE, PROMETHEUS_CONTENT_TYPE)],
-        state.telemetry.metrics.render(),
-    )
-        .into_response()
+    let mut text = state.telemetry.metrics.render();
+    if let Some(registry) = state.registry() {
+        text.push_str(&model_usage(registry));
+    }
+    ([(header::CONTENT_TYPE, PROMETHEUS_CONTENT_TYPE)], text).into_response()
+}
+
+/// Per-model counters of the inferences served (the warm-up is not counted).
+fn model_usage(registry: &crate::models::ModelRegistry) -> String {
+    use std::fmt::Write;
+    let mut out = String::new();
+    out.push_str("# HELP upose3d_model_inferences_total ONNX Runtime inferences per model.\n");
+    out.push_str("# TYPE upose3d_model_inferences_total counter\n");
+    for model in registry.models() {
+        let usage = model.pool.usage();
+        let _ = writeln!(
+            out,
+            "upose3d_model_inferences_total{{model=\"{}\"}} {}",
+            model.name, usage.inferences
+        );
+    }
+    out.push_str(
+        "# HELP upose3d_model_inference_seconds_total Seconds spent in ONNX Runtime per model.\n",
+    );
+    out.push_str("# TYPE upose3d_model_inference_seconds_total counter\n");
+    for model in registry.models() {
+        let usage = model.pool.usage();
+        let _ = writeln!(
+            out,
+            "upose3d_model_inference_seconds_total{{model=\"{}\"}} {}",
+            model.name, usage.seconds
+        );
+    }
+    out
 }
 
 /// Latency percentiles per route and stage, over the last 60 s and the last 1000 samples.

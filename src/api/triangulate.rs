@@ -16,6 +16,7 @@ use super::types::{
 };
 use super::AppState;
 use crate::camera::{cameras_from_specs, Camera, CameraSpec};
+use crate::compiler::RefinedClip;
 use crate::density::{ResidualModel, DEFAULT_STUDENT_DOF, RLE_LAPLACE_SCALE};
 use crate::triangulate::mle::{
     mle_clip, sigma_from_score, CompilerBranch, MleEstimate, MleParams, Solver3d, ViewKeypoints,
@@ -103,11 +104,41 @@ pub async fn triangulate(
     ApiJson(request): ApiJson<TriangulateRequest>,
 ) -> Result<Json<TriangulateResponse>, ApiError> {
     let started = Instant::now();
-    let specs = resolve_cameras(&state, &request)?;
+    let specs = resolve_cameras(&state, request.cameras.as_ref(), request.rig.as_ref())?;
     let method = request.options.method;
-    let solve = solver_for(&request.options)?;
     let clip = validate(specs, &request)?;
-    let min_views = request.options.min_views.unwrap_or(triangulate::MIN_VIEWS);
+    let (clip, solved) = solve_clip(&state, clip, &request.options).await?;
+    let mut timing_ms = solved.timing_ms;
+    timing_ms.insert("total".to_string(), started.elapsed().as_secs_f64() * 1e3);
+    Ok(Json(TriangulateResponse {
+        joints: clip.joints,
+        units: clip.units,
+        method,
+        frames: solved.frames,
+        warnings: Vec::new(),
+        timing_ms,
+    }))
+}
+
+/// The 3D result of a clip, with what the compiler refined (for `upose3d`).
+pub struct Solved {
+    pub frames: Vec<FrameOutput>,
+    /// `upose3d`: the compiler's `mu′`, `sigma′` per frame, view and joint.
+    pub refined: Option<RefinedClip>,
+    /// Milliseconds per stage (`compiler`, and the solver's name or `mle`).
+    pub timing_ms: BTreeMap<String, f64>,
+}
+
+/// Runs the requested method over a validated clip, off the async threads;
+/// records the stages in the telemetry. Gives the clip back with the result.
+pub async fn solve_clip(
+    state: &AppState,
+    clip: Clip,
+    options: &TriangulateOptions,
+) -> Result<(Clip, Solved), ApiError> {
+    let method = options.method;
+    let solve = solver_for(options)?;
+    let min_views = options.min_views.unwrap_or(triangulate::MIN_VIEWS);
     let mut timing_ms = BTreeMap::new();
 
     let refined = match solve {
@@ -136,42 +167,33 @@ pub async fn triangulate(
     };
 
     let solve_started = Instant::now();
-    let (clip, frames) = tokio::task::spawn_blocking(move || {
+    let (clip, refined, frames) = tokio::task::spawn_blocking(move || {
         let compiler = refined.as_ref().map(|(c, r)| CompilerBranch {
             keypoints: r,
             model: &c.density,
         });
         let frames = run_solver(&clip, &solve, min_views, compiler.as_ref());
-        (clip, frames)
+        (clip, refined.map(|(_, r)| r), frames)
     })
     .await
     .map_err(|e| ApiError::internal(format!("triangulation task failed: {e}")))?;
     let frames = frames?;
     let solve_elapsed = solve_started.elapsed();
-    state.telemetry.record_stage(
-        if method == Method::Upose3d {
-            "mle"
-        } else {
-            method.name()
-        },
-        solve_elapsed,
-    );
-
     let solver_stage = if method == Method::Upose3d {
         "mle"
     } else {
         method.name()
     };
+    state.telemetry.record_stage(solver_stage, solve_elapsed);
     timing_ms.insert(solver_stage.to_string(), solve_elapsed.as_secs_f64() * 1e3);
-    timing_ms.insert("total".to_string(), started.elapsed().as_secs_f64() * 1e3);
-    Ok(Json(TriangulateResponse {
-        joints: clip.joints,
-        units: clip.units,
-        method,
-        frames,
-        warnings: Vec::new(),
-        timing_ms,
-    }))
+    Ok((
+        clip,
+        Solved {
+            frames,
+            refined,
+            timing_ms,
+        },
+    ))
 }
 
 /// Runs the solver over the clip and formats every frame.
@@ -244,12 +266,13 @@ fn run_solver(
     }
 }
 
-/// The cameras of the request: inline, or the registered rig it names.
-fn resolve_cameras(
+/// The cameras of a request: inline, or the registered rig it names.
+pub fn resolve_cameras(
     state: &AppState,
-    request: &TriangulateRequest,
+    cameras: Option<&Vec<CameraSpec>>,
+    rig: Option<&String>,
 ) -> Result<Vec<CameraSpec>, ApiError> {
-    match (&request.cameras, &request.rig) {
+    match (cameras, rig) {
         (Some(_), Some(_)) => Err(ApiError::invalid(
             "rig",
             "give either `cameras` or `rig`, not both",
@@ -299,7 +322,7 @@ fn solver_for(options: &TriangulateOptions) -> Result<Solve, ApiError> {
     }
 }
 
-fn rig_units(specs: &[CameraSpec]) -> Result<String, ApiError> {
+pub fn rig_units(specs: &[CameraSpec]) -> Result<String, ApiError> {
     let first = specs.first().and_then(|s| s.units.clone());
     if let Some((index, spec)) = specs.iter().enumerate().find(|(_, s)| s.units != first) {
         return Err(ApiError::invalid(
@@ -313,7 +336,7 @@ fn rig_units(specs: &[CameraSpec]) -> Result<String, ApiError> {
     Ok(first.unwrap_or_else(|| UNKNOWN_UNITS.to_string()))
 }
 
-fn validate_joints(joints: &[String]) -> Result<(), ApiError> {
+pub fn validate_joints(joints: &[String]) -> Result<(), ApiError> {
     if joints.is_empty() {
         return Err(ApiError::invalid("joints", "must name at least one joint"));
     }

@@ -9,7 +9,9 @@ use utoipa::ToSchema;
 use crate::camera::CameraSpec;
 
 /// How 3D points are computed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema, clap::ValueEnum,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Method {
     /// Pose compiler plus image-branch MLE (the default).
@@ -158,5 +160,145 @@ pub struct TriangulateResponse {
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub warnings: Vec<String>,
     /// Milliseconds per stage and in total.
+    pub timing_ms: BTreeMap<String, f64>,
+}
+
+/// `options` of a `/v1/poses` request; every field is optional.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PosesOptions {
+    #[serde(default)]
+    pub method: Method,
+    /// Fewest valid views a joint needs (at least 2; default 2).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min_views: Option<usize>,
+    /// 2D keypoints whose score (BlazePose: visibility) is below this are left out
+    /// of the 3D solve (default 0.3).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub keypoint_score_threshold: Option<f64>,
+    /// A view whose pose score is below this has no 2D pose (default 0.5, the
+    /// model's own threshold; higher values are stricter).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pose_score_threshold: Option<f64>,
+    /// The compiler's temporal window (frames); must be the loaded compiler's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub window: Option<usize>,
+    /// The 2D estimator, by model name (default: the shipped BlazePose landmark model).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimator: Option<String>,
+    /// Return the per-view 2D results (`views_2d`).
+    #[serde(default)]
+    pub return_2d: bool,
+    /// RANSAC inlier threshold, raw pixels (default 15).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ransac_threshold_px: Option<f64>,
+    /// `mle`: the density of a keypoint given its sigma (default `student`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub density: Option<Density>,
+    /// `mle`, `upose3d`: the 3D refinement (default `newton`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub solver: Option<Solver>,
+    /// upose3d: a joint whose largest 3D standard deviation exceeds this (rig units) is null.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_sigma_3d: Option<f64>,
+}
+
+impl PosesOptions {
+    /// The options of the 3D stage.
+    pub fn triangulation(&self) -> TriangulateOptions {
+        TriangulateOptions {
+            method: self.method,
+            min_views: self.min_views,
+            score_threshold: None,
+            ransac_threshold_px: self.ransac_threshold_px,
+            density: self.density,
+            solver: self.solver,
+            max_sigma_3d: self.max_sigma_3d,
+        }
+    }
+}
+
+/// One view of one frame of `/v1/poses`: the image, inline or as a multipart part.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PoseViewInput {
+    /// Camera name in the rig.
+    pub camera: String,
+    /// Base64 JPEG or PNG (a `data:` URL prefix is accepted). JSON requests only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image: Option<String>,
+    /// Multipart requests: the name of the part holding this view's image
+    /// (default `"<frame index>:<camera>"`, e.g. `0:cam01`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub part: Option<String>,
+    /// Optional person box `[x, y, w, h]`, raw image pixels (skips the detector).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Vec<f64>>)]
+    pub bbox: Option<[f64; 4]>,
+}
+
+/// One synchronized frame of images.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PoseFrameInput {
+    pub views: Vec<PoseViewInput>,
+}
+
+/// `POST /v1/poses`: images in, 3D out (JSON; or the `metadata` part of a multipart body).
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PosesRequest {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cameras: Option<Vec<CameraSpec>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rig: Option<String>,
+    /// Joints to return (default: every joint of the 2D estimator).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub joints: Option<Vec<String>>,
+    /// Consecutive synchronized frames, oldest first.
+    pub frames: Vec<PoseFrameInput>,
+    #[serde(default)]
+    pub options: PosesOptions,
+}
+
+/// The 2D result of one view of one frame (`options.return_2d`), raw image pixels.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct View2dOutput {
+    pub camera: String,
+    #[schema(value_type = Vec<Option<Vec<f64>>>)]
+    pub keypoints: Vec<Option<[f64; 2]>>,
+    #[schema(value_type = Vec<Option<Vec<f64>>>)]
+    pub sigma: Vec<Option<[f64; 2]>>,
+    /// Per keypoint confidence (BlazePose: visibility).
+    pub scores: Vec<Option<f64>>,
+    /// `upose3d`: the compiler's refined keypoints `mu′` and `sigma′`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Vec<Option<Vec<f64>>>>)]
+    pub compiler_keypoints: Option<Vec<Option<[f64; 2]>>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Vec<Option<Vec<f64>>>>)]
+    pub compiler_sigma: Option<Vec<Option<[f64; 2]>>>,
+    /// The person crop's axis-aligned bounds `[x, y, w, h]`.
+    #[schema(value_type = Option<Vec<f64>>)]
+    pub bbox: Option<[f64; 4]>,
+    /// The pose score (BlazePose: the landmark model's pose flag).
+    pub score: Option<f64>,
+    /// Where the crop came from: `detector`, `tracking` or `box`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub crop: Option<String>,
+}
+
+/// The response of `/v1/poses`.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct PosesResponse {
+    pub joints: Vec<String>,
+    pub units: String,
+    pub method: Method,
+    pub frames: Vec<FrameOutput>,
+    /// `options.return_2d`: per frame, one entry per view of the request.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub views_2d: Option<Vec<Vec<View2dOutput>>>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
     pub timing_ms: BTreeMap<String, f64>,
 }

@@ -142,13 +142,20 @@ pub fn letterbox_padding(width: u32, height: u32) -> [f64; 2] {
     ]
 }
 
+/// A point normalized to the letterboxed input → normalized to the image (letterbox removed).
+pub fn image_normalized_from_input(point: &Vector2<f64>, width: u32, height: u32) -> Vector2<f64> {
+    let [left, top] = letterbox_padding(width, height);
+    Vector2::new(
+        (point.x - left) / (1.0 - 2.0 * left),
+        (point.y - top) / (1.0 - 2.0 * top),
+    )
+}
+
 /// A point normalized to the letterboxed input → image pixels (pixel centres at
 /// integers, DESIGN.md).
 pub fn image_pixel_from_input(point: &Vector2<f64>, width: u32, height: u32) -> Vector2<f64> {
-    let [left, top] = letterbox_padding(width, height);
-    let x = (point.x - left) / (1.0 - 2.0 * left);
-    let y = (point.y - top) / (1.0 - 2.0 * top);
-    Vector2::new(x * f64::from(width) - 0.5, y * f64::from(height) - 0.5)
+    let n = image_normalized_from_input(point, width, height);
+    Vector2::new(n.x * f64::from(width) - 0.5, n.y * f64::from(height) - 0.5)
 }
 
 #[cfg(test)]

@@ -7,8 +7,8 @@ mod pool;
 mod registry;
 
 pub use metadata::{KindDetails, ModelKind, ModelMetadata, Preprocessing, TensorSpec};
-pub use pool::{NamedTensor, SessionPool, TensorMap};
-pub use registry::{LoadedModel, ModelRegistry, RegistryOptions};
+pub use pool::{NamedTensor, PoolUsage, SessionPool, TensorMap};
+pub use registry::{build_session, LoadedModel, ModelRegistry, RegistryOptions};
 
 use std::path::PathBuf;
 

@@ -22,6 +22,15 @@ pub struct SessionPool {
     idle: Mutex<Vec<Session>>,
     permits: Semaphore,
     size: usize,
+    usage: Mutex<PoolUsage>,
+}
+
+/// What the pool's sessions have done since start: inferences and the seconds
+/// spent inside `Session::run` (with tensor conversion), for `/metrics`.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PoolUsage {
+    pub inferences: u64,
+    pub seconds: f64,
 }
 
 /// Returns its session to the pool when dropped.
@@ -50,11 +59,21 @@ impl SessionPool {
             idle: Mutex::new(sessions),
             permits: Semaphore::new(size),
             size,
+            usage: Mutex::new(PoolUsage::default()),
         }
     }
 
     pub fn size(&self) -> usize {
         self.size
+    }
+
+    pub fn model(&self) -> &str {
+        &self.model
+    }
+
+    /// Inferences run and seconds spent in them so far.
+    pub fn usage(&self) -> PoolUsage {
+        *self.usage.lock().unwrap_or_else(PoisonError::into_inner)
     }
 
     /// Runs one inference without blocking an async worker: waits for a free
@@ -85,7 +104,13 @@ impl SessionPool {
             session: Some(session),
         };
         let session = checked_out.session.as_mut().ok_or_else(|| self.closed())?;
-        run_session(&self.model, session, inputs)
+        let started = std::time::Instant::now();
+        let result = run_session(&self.model, session, inputs);
+        let elapsed = started.elapsed().as_secs_f64();
+        let mut usage = self.usage.lock().unwrap_or_else(PoisonError::into_inner);
+        usage.inferences += 1;
+        usage.seconds += elapsed;
+        result
     }
 
     /// Runs `inputs` once on every session of the pool (the warm-up check).

@@ -154,7 +154,9 @@ fn load_model(
     })
 }
 
-fn build_session(
+/// One ONNX Runtime session for `path`, built as the pool builds its sessions
+/// (all graph optimizations, `intra_threads` threads).
+pub fn build_session(
     env: &Environment,
     name: &str,
     path: &Path,

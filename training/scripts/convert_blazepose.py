@@ -952,14 +952,191 @@ def refine_from_heatmap(xy: np.ndarray, heatmap: np.ndarray, kernel_size: int | 
 
 def decode_landmarks(out: dict[str, np.ndarray], i: int, roi, img_w: int, img_h: int, kernel_size: int | None = None):
     """-> (pixels [33, 2] in the image, visibility [33], presence [33], pose_flag)."""
+    d = decode_landmarks_full(out, i, roi, img_w, img_h, kernel_size)
+    return d["pixels"], d["visibility"], d["presence"], d["pose_flag"]
+
+
+# --- Landmark uncertainty (docs/blazepose.md section 4). The Rust server implements the
+# same formulas; models/blazepose-landmark-full.sigma.json holds the calibration.
+
+#: A heatmap cell is this many crop pixels (256 / 64).
+HEATMAP_CELL_CROP_PX = 4.0
+#: Visibility floor of the visibility factor ``max(visibility, floor) ** (-2 * exponent)``.
+SIGMA_VISIBILITY_FLOOR = 0.05
+#: The uncalibrated heatmap sigma: scale 1, floor 0, exponent 0.
+UNCALIBRATED_SIGMA = {"scale": 1.0, "floor_crop_px": 0.0, "visibility_exponent": 0.0}
+
+
+def unrefined_sigma_crop_px(kernel_size: int | None = None) -> float:
+    """The sigma (crop px) given to a landmark the heatmap does not refine: the window's side."""
+    return float((kernel_size or HEATMAP_REFINEMENT["kernel_size"]) * HEATMAP_CELL_CROP_PX)
+
+
+def heatmap_covariance(xy: np.ndarray, heatmap: np.ndarray, kernel_size: int | None = None):
+    """Per-landmark covariance of the heatmap window, in crop pixels².
+
+    ``xy`` [L, 2] are the UNREFINED normalized crop coordinates (raw / 256), ``heatmap``
+    [64, 64, L] logits. The window and the "refined" test are refine_from_heatmap's.
+    Refined: ``16 * (C + I/12)`` with C the conf-weighted covariance of the window's
+    (col, row) cell indices (1/12: one cell's variance; a cell is 4 crop px).
+    Not refined: ``(kernel * 4)**2 * I``. Returns (cov [L, 2, 2] in (x, y) order, refined [L] bool).
+    """
+    o = HEATMAP_REFINEMENT
+    hh, hw, _ = heatmap.shape
+    kernel = kernel_size or o["kernel_size"]
+    off = (kernel - 1) // 2
+    cell2 = HEATMAP_CELL_CROP_PX**2
+    n = xy.shape[0]
+    cov = np.zeros((n, 2, 2))
+    refined = np.zeros(n, dtype=bool)
+    for k in range(n):
+        col, row = int(xy[k, 0] * hw), int(xy[k, 1] * hh)  # truncation toward zero, as C++
+        if 0 <= col < hw and 0 <= row < hh:
+            r0, r1 = max(0, row - off), min(hh, row + off + 1)
+            c0, c1 = max(0, col - off), min(hw, col + off + 1)
+            conf = sigmoid(heatmap[r0:r1, c0:c1, k].astype(np.float64))
+            total = conf.sum()
+            if conf.max() >= o["min_confidence_to_refine"] and total > 0:
+                rows, cols = np.mgrid[r0:r1, c0:c1]
+                mc = (cols * conf).sum() / total
+                mr = (rows * conf).sum() / total
+                dc, dr = cols - mc, rows - mr
+                var_c = (conf * dc * dc).sum() / total
+                var_r = (conf * dr * dr).sum() / total
+                cov_cr = (conf * dc * dr).sum() / total
+                cov[k] = cell2 * (np.array([[var_c, cov_cr], [cov_cr, var_r]]) + np.eye(2) / 12.0)
+                refined[k] = True
+                continue
+        cov[k] = unrefined_sigma_crop_px(kernel) ** 2 * np.eye(2)
+    return cov, refined
+
+
+def calibrated_covariance(cov_crop: np.ndarray, visibility: np.ndarray, calibration: dict) -> np.ndarray:
+    """``(scale² Σ_crop + floor² I) * max(visibility, 0.05) ** (-2 * exponent)``, crop px².
+
+    ``calibration``: scale, floor_crop_px, visibility_exponent (and optionally
+    visibility_floor), as in models/blazepose-landmark-full.sigma.json.
+    """
+    scale = float(calibration["scale"])
+    floor = float(calibration["floor_crop_px"])
+    expo = float(calibration["visibility_exponent"])
+    vfloor = float(calibration.get("visibility_floor", SIGMA_VISIBILITY_FLOOR))
+    factor = np.maximum(np.asarray(visibility, np.float64), vfloor) ** (-2.0 * expo)
+    return (scale**2 * cov_crop + floor**2 * np.eye(2)) * factor[:, None, None]
+
+
+def covariance_to_image(cov_crop: np.ndarray, roi) -> np.ndarray:
+    """Crop-pixel covariances [L, 2, 2] -> image pixels²: ``R S Σ S Rᵀ`` with
+    S = diag(width, height) / 256 (= size/256 for the square ROI) and R the ROI rotation."""
+    _, _, rw, rh, rot = roi
+    c, s = math.cos(rot), math.sin(rot)
+    m = np.array([[c, -s], [s, c]]) @ np.diag([rw / 256.0, rh / 256.0])
+    return m @ cov_crop @ m.T
+
+
+def axis_sigma(cov: np.ndarray) -> np.ndarray:
+    """[L, 2, 2] -> per-axis sigma [L, 2] = sqrt(diag)."""
+    return np.sqrt(np.stack([cov[:, 0, 0], cov[:, 1, 1]], axis=1))
+
+
+def decode_landmarks_full(
+    out: dict[str, np.ndarray],
+    i: int,
+    roi,
+    img_w: int,
+    img_h: int,
+    kernel_size: int | None = None,
+    calibration: dict | None = None,
+) -> dict:
+    """Everything decode_landmarks computes, plus z, refinement flags and sigmas.
+
+    Keys: pixels [33, 2], z [33] (px, z * size), visibility [33], presence [33],
+    pose_flag, refined [33], cov_crop [33, 2, 2] (heatmap covariance, crop px²),
+    sigma_heatmap [33, 2] (uncalibrated, image px), sigma [33, 2] (calibrated with
+    ``calibration``; None without one), all_pixels [39, 2] (rows 33, 34: the
+    auxiliary ROI points).
+    """
     raw = out["landmarks"][i].reshape(39, 5).astype(np.float64)
-    xy = raw[:, :2] / 256.0
-    xy = refine_from_heatmap(xy, out["heatmap"][i], kernel_size)
+    xy0 = raw[:, :2] / 256.0
+    heatmap = out["heatmap"][i]
+    xy = refine_from_heatmap(xy0, heatmap, kernel_size)
     cx, cy, rw, rh, rot = roi
     lx, ly = (xy[:, 0] - 0.5) * rw, (xy[:, 1] - 0.5) * rh
     c, s = math.cos(rot), math.sin(rot)
     px = np.stack([cx + c * lx - s * ly, cy + s * lx + c * ly], axis=1)
-    return px[:33], sigmoid(raw[:33, 3]), sigmoid(raw[:33, 4]), float(out["pose_flag"][i, 0])
+    vis = sigmoid(raw[:, 3])
+    cov_crop, refined = heatmap_covariance(xy0, heatmap, kernel_size)
+    sigma_heatmap = axis_sigma(covariance_to_image(cov_crop, roi))
+    sigma = None
+    if calibration is not None:
+        sigma = axis_sigma(covariance_to_image(calibrated_covariance(cov_crop, vis, calibration), roi))[:33]
+    return {
+        "pixels": px[:33],
+        "z": raw[:33, 2] / 256.0 * rw,
+        "visibility": vis[:33],
+        "presence": sigmoid(raw[:33, 4]),
+        "pose_flag": float(out["pose_flag"][i, 0]),
+        "refined": refined[:33],
+        "cov_crop": cov_crop[:33],
+        "sigma_heatmap": sigma_heatmap[:33],
+        "sigma": sigma,
+        "all_pixels": px,
+    }
+
+
+def roi_from_landmark_pixels(p0, p1):
+    """Tracking ROI from the auxiliary landmarks 33 (p0) and 34 (p1), image pixels:
+    roi_from_keypoints' formulas without the normalization."""
+    r = ROI_FROM_KEYPOINTS
+    x0, y0 = float(p0[0]), float(p0[1])
+    x1, y1 = float(p1[0]), float(p1[1])
+    size = 2.0 * math.hypot(x1 - x0, y1 - y0)
+    rotation = normalize_radians(
+        math.radians(r["rotation_vector_target_angle_degrees"]) - math.atan2(-(y1 - y0), x1 - x0)
+    )
+    return (x0, y0, size * r["scale_x"], size * r["scale_y"], rotation)
+
+
+def detect_pose(frame: np.ndarray, detector, anchors: np.ndarray | None = None):
+    """Static-image detection: letterbox -> detector -> decode + weighted NMS -> best
+    detection -> letterbox removal. ``detector(x)`` maps [1, 224, 224, 3] float32 to
+    {"regressors", "scores"}. Returns None (no detection) or a dict with score,
+    box_normalized [x, y, w, h], keypoints_normalized [4, 2] (normalized image
+    coordinates), padding (l, t, r, b) and roi (roi_from_keypoints of kp0, kp1)."""
+    h, w = frame.shape[:2]
+    inp, pad = letterbox_input(frame, 224)
+    x = (inp.astype(np.float32) / 255.0 - 0.5) / 0.5
+    out = detector(x[None])
+    anchors = ssd_anchors() if anchors is None else anchors
+    dets = decode_detections(out["regressors"][0], out["scores"][0], anchors)
+    if not dets:
+        return None
+    score, box, kps = dets[0]
+    sx, sy = 1.0 - pad[0] - pad[2], 1.0 - pad[1] - pad[3]
+    kps_img = np.stack([(kps[:, 0] - pad[0]) / sx, (kps[:, 1] - pad[1]) / sy], axis=1)
+    box_img = np.array([(box[0] - pad[0]) / sx, (box[1] - pad[1]) / sy, box[2] / sx, box[3] / sy])
+    return {
+        "score": float(score),
+        "box_normalized": box_img,
+        "keypoints_normalized": kps_img,
+        "padding": pad,
+        "detections": len(dets),
+        "roi": roi_from_keypoints(kps_img[0], kps_img[1], w, h),
+    }
+
+
+def landmarks_in_roi(frame: np.ndarray, roi, landmark_model, kernel_size: int | None = None,
+                     calibration: dict | None = None) -> dict:
+    """Crop (replicate border) -> landmark model -> decode_landmarks_full; also the
+    tracking ROI of the next frame ("next_roi", from the auxiliary landmarks)."""
+    import cv2
+
+    h, w = frame.shape[:2]
+    crop = crop_roi(frame, roi, 256, 256, cv2.BORDER_REPLICATE)
+    out = landmark_model(crop.astype(np.float32)[None] / 255.0)
+    d = decode_landmarks_full(out, 0, roi, w, h, kernel_size, calibration)
+    d["next_roi"] = roi_from_landmark_pixels(d["all_pixels"][33], d["all_pixels"][34])
+    return d
 
 
 # ---------------------------------------------------------------------------

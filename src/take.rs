@@ -1,0 +1,534 @@
+//! Offline processing of a recorded take (`upose3d run`): per-camera videos
+//! (decoded by an `ffmpeg` subprocess) or image sequences plus a calibration
+//! file in, 3D keypoints out as JSON and as a TRC marker file (OpenSim,
+//! Pose2Sim). The 2D stage tracks each camera frame to frame; the 3D stage is
+//! the server's own (`api::triangulate::solve_clip`), run once over the whole take.
+
+use std::io::{BufReader, Read, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdout, Command, Stdio};
+use std::sync::Arc;
+use std::time::Instant;
+
+use image::RgbImage;
+use serde::Serialize;
+use thiserror::Error;
+
+use crate::api::triangulate::{rig_units, solve_clip, Clip};
+use crate::api::types::{FrameOutput, Method, TriangulateOptions};
+use crate::api::AppState;
+use crate::camera::{cameras_from_specs, Camera, CameraSpec};
+use crate::estimator::{BlazePose, Keypoint2d, Tracker};
+use crate::triangulate::mle::{Solver3d, ViewKeypoints, DEFAULT_SIGMA_PX};
+
+/// Image files an image-sequence folder may hold.
+const IMAGE_EXTENSIONS: [&str; 3] = ["jpg", "jpeg", "png"];
+/// Video files a take folder may hold.
+const VIDEO_EXTENSIONS: [&str; 5] = ["mp4", "avi", "mov", "mkv", "webm"];
+/// 2D keypoints below this score stay out of the 3D solve (as `/v1/poses`).
+pub const KEYPOINT_SCORE: f64 = crate::api::poses::DEFAULT_KEYPOINT_SCORE;
+
+#[derive(Debug, Error)]
+pub enum TakeError {
+    #[error("{path}: {message}")]
+    Input { path: PathBuf, message: String },
+    #[error("camera {camera}: {message}")]
+    Camera { camera: String, message: String },
+    #[error("ffmpeg/ffprobe: {message} (install the Debian package `ffmpeg`)")]
+    Ffmpeg { message: String },
+    #[error("2D estimator: {0}")]
+    Estimator(String),
+    #[error("3D: {0}")]
+    Solve(String),
+    #[error("writing {path}: {message}")]
+    Output { path: PathBuf, message: String },
+}
+
+fn input_error(path: &Path, message: impl Into<String>) -> TakeError {
+    TakeError::Input {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+/// Where one camera's frames come from.
+#[derive(Debug, Clone)]
+pub enum FrameSource {
+    Video(PathBuf),
+    Images(Vec<PathBuf>),
+}
+
+fn has_extension(path: &Path, extensions: &[&str]) -> bool {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| extensions.contains(&e.to_ascii_lowercase().as_str()))
+}
+
+/// Lowercase letters and digits only: `cam_01` and `cam01` are the same camera.
+fn canonical(name: &str) -> String {
+    name.chars()
+        .filter(char::is_ascii_alphanumeric)
+        .map(|c| c.to_ascii_lowercase())
+        .collect()
+}
+
+/// The digits of a name as a number (`cam_03` → 3).
+fn number_in(name: &str) -> Option<u64> {
+    let digits: String = name.chars().filter(char::is_ascii_digit).collect();
+    digits.parse().ok()
+}
+
+/// Every video file or image folder of `dir`, by stem.
+fn candidates(dir: &Path) -> Result<Vec<(String, FrameSource)>, TakeError> {
+    let entries = std::fs::read_dir(dir).map_err(|e| input_error(dir, e.to_string()))?;
+    let mut found = Vec::new();
+    for entry in entries.flatten() {
+        let path = entry.path();
+        let stem = path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        if path.is_dir() {
+            let mut images: Vec<PathBuf> = std::fs::read_dir(&path)
+                .map_err(|e| input_error(&path, e.to_string()))?
+                .flatten()
+                .map(|e| e.path())
+                .filter(|p| has_extension(p, &IMAGE_EXTENSIONS))
+                .collect();
+            images.sort();
+            if !images.is_empty() {
+                found.push((stem, FrameSource::Images(images)));
+            }
+        } else if has_extension(&path, &VIDEO_EXTENSIONS) {
+            found.push((stem, FrameSource::Video(path)));
+        }
+    }
+    found.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(found)
+}
+
+/// Pairs every camera with its video or image folder: same name, else same
+/// name without separators, else same number.
+pub fn match_sources(dir: &Path, cameras: &[Camera]) -> Result<Vec<FrameSource>, TakeError> {
+    let found = candidates(dir)?;
+    cameras
+        .iter()
+        .map(|camera| {
+            let name = camera.name();
+            let by = |f: &dyn Fn(&str) -> bool| {
+                let hits: Vec<&FrameSource> = found
+                    .iter()
+                    .filter(|(s, _)| f(s))
+                    .map(|(_, src)| src)
+                    .collect();
+                (hits.len() == 1).then(|| hits[0].clone())
+            };
+            by(&|s| s == name)
+                .or_else(|| by(&|s| canonical(s) == canonical(name)))
+                .or_else(|| by(&|s| number_in(s).is_some() && number_in(s) == number_in(name)))
+                .ok_or_else(|| TakeError::Camera {
+                    camera: name.to_string(),
+                    message: format!(
+                        "no video or image folder in {} matches this camera (found: {})",
+                        dir.display(),
+                        found
+                            .iter()
+                            .map(|f| f.0.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                })
+        })
+        .collect()
+}
+
+/// Reads one camera's frames in order.
+pub enum FrameReader {
+    Video {
+        child: Child,
+        stdout: BufReader<ChildStdout>,
+        width: u32,
+        height: u32,
+    },
+    Images {
+        paths: std::vec::IntoIter<PathBuf>,
+    },
+}
+
+fn ffprobe_size(path: &Path) -> Result<(u32, u32), TakeError> {
+    let output = Command::new("ffprobe")
+        .args(["-v", "error", "-select_streams", "v:0", "-show_entries"])
+        .args(["stream=width,height", "-of", "csv=p=0:s=x"])
+        .arg(path)
+        .output()
+        .map_err(|e| TakeError::Ffmpeg {
+            message: e.to_string(),
+        })?;
+    let text = String::from_utf8_lossy(&output.stdout);
+    let mut parts = text.trim().split('x').map(|v| v.trim().parse::<u32>());
+    match (parts.next(), parts.next()) {
+        (Some(Ok(w)), Some(Ok(h))) if w > 0 && h > 0 => Ok((w, h)),
+        _ => Err(input_error(
+            path,
+            format!(
+                "ffprobe found no video stream ({})",
+                String::from_utf8_lossy(&output.stderr).trim()
+            ),
+        )),
+    }
+}
+
+/// Frames in a video as its container states them (no decoding).
+pub fn ffprobe_frames(path: &Path) -> Option<usize> {
+    let output = Command::new("ffprobe")
+        .args(["-v", "error", "-select_streams", "v:0", "-show_entries"])
+        .args(["stream=nb_frames", "-of", "csv=p=0"])
+        .arg(path)
+        .output()
+        .ok()?;
+    String::from_utf8_lossy(&output.stdout).trim().parse().ok()
+}
+
+/// Frame rate of a video, frames per second.
+pub fn ffprobe_rate(path: &Path) -> Option<f64> {
+    let output = Command::new("ffprobe")
+        .args(["-v", "error", "-select_streams", "v:0", "-show_entries"])
+        .args(["stream=r_frame_rate", "-of", "csv=p=0"])
+        .arg(path)
+        .output()
+        .ok()?;
+    let text = String::from_utf8_lossy(&output.stdout);
+    let (num, den) = text.trim().split_once('/')?;
+    let rate = num.parse::<f64>().ok()? / den.parse::<f64>().ok()?;
+    (rate.is_finite() && rate > 0.0).then_some(rate)
+}
+
+impl FrameReader {
+    pub fn open(source: &FrameSource) -> Result<Self, TakeError> {
+        match source {
+            FrameSource::Images(paths) => Ok(Self::Images {
+                paths: paths.clone().into_iter(),
+            }),
+            FrameSource::Video(path) => {
+                let (width, height) = ffprobe_size(path)?;
+                let mut child = Command::new("ffmpeg")
+                    .args(["-v", "error", "-i"])
+                    .arg(path)
+                    .args(["-f", "rawvideo", "-pix_fmt", "rgb24", "-"])
+                    .stdout(Stdio::piped())
+                    .stderr(Stdio::null())
+                    .spawn()
+                    .map_err(|e| TakeError::Ffmpeg {
+                        message: e.to_string(),
+                    })?;
+                let stdout = child.stdout.take().ok_or_else(|| TakeError::Ffmpeg {
+                    message: "no stdout".into(),
+                })?;
+                Ok(Self::Video {
+                    child,
+                    stdout: BufReader::new(stdout),
+                    width,
+                    height,
+                })
+            }
+        }
+    }
+
+    /// The next frame, `None` at the end.
+    pub fn next_frame(&mut self) -> Option<Result<RgbImage, TakeError>> {
+        match self {
+            Self::Images { paths } => paths.next().map(|path| {
+                image::open(&path)
+                    .map(|i| i.to_rgb8())
+                    .map_err(|e| input_error(&path, e.to_string()))
+            }),
+            Self::Video {
+                stdout,
+                width,
+                height,
+                ..
+            } => {
+                let mut buffer = vec![0u8; *width as usize * *height as usize * 3];
+                match stdout.read_exact(&mut buffer) {
+                    Ok(()) => RgbImage::from_raw(*width, *height, buffer).map(Ok),
+                    Err(_) => None,
+                }
+            }
+        }
+    }
+}
+
+impl Drop for FrameReader {
+    fn drop(&mut self) {
+        if let Self::Video { child, .. } = self {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+/// Axes of the TRC file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum TrcAxes {
+    /// OpenSim's Y-up frame as Pose2Sim writes it: (X, Y, Z) = world (y, z, x).
+    Opensim,
+    /// The calibration's world frame unchanged.
+    World,
+}
+
+/// Writes a TRC marker file (tab-separated, `PathFileType 4`); missing points are empty.
+pub fn write_trc(
+    out: &mut impl Write,
+    file_name: &str,
+    joints: &[String],
+    frames: &[FrameOutput],
+    rate: f64,
+    units: &str,
+    axes: TrcAxes,
+) -> std::io::Result<()> {
+    writeln!(out, "PathFileType\t4\t(X/Y/Z)\t{file_name}")?;
+    writeln!(out, "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames")?;
+    let n = frames.len();
+    writeln!(
+        out,
+        "{rate}\t{rate}\t{n}\t{}\t{units}\t{rate}\t1\t{n}",
+        joints.len()
+    )?;
+    let names: Vec<String> = joints.iter().map(|j| format!("{j}\t\t")).collect();
+    writeln!(
+        out,
+        "Frame#\tTime\t{}",
+        names.join("\t").trim_end_matches('\t')
+    )?;
+    let axes_row: Vec<String> = (1..=joints.len())
+        .map(|i| format!("X{i}\tY{i}\tZ{i}"))
+        .collect();
+    writeln!(out, "\t\t{}", axes_row.join("\t"))?;
+    writeln!(out)?;
+    for (t, frame) in frames.iter().enumerate() {
+        write!(out, "{}\t{}", t + 1, t as f64 / rate)?;
+        for point in &frame.keypoints3d {
+            match point {
+                Some([x, y, z]) => {
+                    let [a, b, c] = match axes {
+                        TrcAxes::Opensim => [*y, *z, *x],
+                        TrcAxes::World => [*x, *y, *z],
+                    };
+                    write!(out, "\t{a}\t{b}\t{c}")?;
+                }
+                None => write!(out, "\t\t\t")?,
+            }
+        }
+        writeln!(out)?;
+    }
+    Ok(())
+}
+
+/// What `upose3d run` writes as JSON.
+#[derive(Serialize)]
+pub struct TakeOutput {
+    pub joints: Vec<String>,
+    pub units: String,
+    pub method: Method,
+    pub cameras: Vec<String>,
+    pub frame_rate: f64,
+    pub frames: Vec<FrameOutput>,
+    /// Per frame and camera: the 2D keypoints (`null` where the view had no pose).
+    pub keypoints2d: Vec<Vec<Option<Vec<Option<[f64; 2]>>>>>,
+    pub timing_s: std::collections::BTreeMap<String, f64>,
+}
+
+/// The 2D results of one frame kept for the solve: per camera, the 33 keypoints.
+type Frame2d = Vec<Option<Vec<Keypoint2d>>>;
+
+/// Runs the 2D stage over every frame of every camera, tracking per camera.
+pub async fn estimate_take_2d(
+    blazepose: &BlazePose,
+    readers: &mut [FrameReader],
+    max_frames: Option<usize>,
+    mut progress: impl FnMut(usize),
+) -> Result<Vec<Frame2d>, TakeError> {
+    let mut tracker = Tracker::new(readers.len());
+    let mut frames = Vec::new();
+    while max_frames.is_none_or(|m| frames.len() < m) {
+        let mut images = Vec::with_capacity(readers.len());
+        for reader in readers.iter_mut() {
+            match reader.next_frame() {
+                Some(frame) => images.push(Arc::new(frame?)),
+                None => return Ok(frames),
+            }
+        }
+        let poses = blazepose
+            .estimate(&images, &tracker.crops())
+            .await
+            .map_err(|e| TakeError::Estimator(e.to_string()))?;
+        tracker.update(&poses);
+        frames.push(
+            poses
+                .iter()
+                .map(|p| p.person().map(|p| p.keypoints.clone()))
+                .collect(),
+        );
+        progress(frames.len());
+    }
+    Ok(frames)
+}
+
+/// The 3D stage's clip from the 2D results.
+pub fn take_clip(
+    specs: &[CameraSpec],
+    joints: &[String],
+    frames: &[Frame2d],
+    solver: Solver3d,
+) -> Result<Clip, TakeError> {
+    let cameras = cameras_from_specs(specs).map_err(|e| TakeError::Solve(e.to_string()))?;
+    let units = rig_units(specs).map_err(|e| TakeError::Solve(e.message))?;
+    let frames = frames
+        .iter()
+        .map(|frame| {
+            frame
+                .iter()
+                .map(|view| {
+                    let (keypoints, sigma) = (0..joints.len())
+                        .map(|k| match view.as_ref().and_then(|v| v.get(k)) {
+                            Some(kp) if kp.score.is_none_or(|s| s >= KEYPOINT_SCORE) => {
+                                (Some([kp.xy.x, kp.xy.y]), [kp.sigma.x, kp.sigma.y])
+                            }
+                            _ => (None, [DEFAULT_SIGMA_PX; 2]),
+                        })
+                        .unzip();
+                    ViewKeypoints { keypoints, sigma }
+                })
+                .collect()
+        })
+        .collect();
+    Ok(Clip {
+        cameras,
+        units,
+        joints: joints.to_vec(),
+        frames,
+        solver,
+    })
+}
+
+/// Solves the whole take and writes `<name>.json` and `<name>.trc` into `out_dir`.
+#[allow(clippy::too_many_arguments)]
+pub async fn solve_and_write(
+    state: &AppState,
+    specs: &[CameraSpec],
+    blazepose: &BlazePose,
+    frames_2d: Vec<Frame2d>,
+    options: &TriangulateOptions,
+    frame_rate: f64,
+    out_dir: &Path,
+    name: &str,
+    axes: TrcAxes,
+    mut timing_s: std::collections::BTreeMap<String, f64>,
+) -> Result<TakeOutput, TakeError> {
+    let started = Instant::now();
+    let clip = take_clip(specs, &blazepose.joints, &frames_2d, Solver3d::Newton)?;
+    let (clip, solved) = solve_clip(state, clip, options)
+        .await
+        .map_err(|e| TakeError::Solve(e.to_string()))?;
+    timing_s.insert("solve_3d".into(), started.elapsed().as_secs_f64());
+    let output = TakeOutput {
+        joints: clip.joints.clone(),
+        units: clip.units.clone(),
+        method: options.method,
+        cameras: clip.cameras.iter().map(|c| c.name().to_string()).collect(),
+        frame_rate,
+        keypoints2d: frames_2d
+            .iter()
+            .map(|frame| {
+                frame
+                    .iter()
+                    .map(|v| {
+                        v.as_ref()
+                            .map(|kps| kps.iter().map(|k| Some([k.xy.x, k.xy.y])).collect())
+                    })
+                    .collect()
+            })
+            .collect(),
+        frames: solved.frames,
+        timing_s,
+    };
+    std::fs::create_dir_all(out_dir).map_err(|e| TakeError::Output {
+        path: out_dir.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    let json_path = out_dir.join(format!("{name}.json"));
+    let trc_path = out_dir.join(format!("{name}.trc"));
+    let write_failed = |path: &Path, e: &dyn std::fmt::Display| TakeError::Output {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    };
+    let json = serde_json::to_vec(&output).map_err(|e| write_failed(&json_path, &e))?;
+    std::fs::write(&json_path, json).map_err(|e| write_failed(&json_path, &e))?;
+    let mut trc = Vec::new();
+    write_trc(
+        &mut trc,
+        &format!("{name}.trc"),
+        &output.joints,
+        &output.frames,
+        frame_rate,
+        &output.units,
+        axes,
+    )
+    .map_err(|e| write_failed(&trc_path, &e))?;
+    std::fs::write(&trc_path, trc).map_err(|e| write_failed(&trc_path, &e))?;
+    Ok(output)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(points: Vec<Option<[f64; 3]>>) -> FrameOutput {
+        let n = points.len();
+        FrameOutput {
+            keypoints3d: points,
+            covariance: vec![None; n],
+            reprojection_error_px: vec![None; n],
+            views_used: vec![Vec::new(); n],
+            views_discounted: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn trc_files_have_the_opensim_header_and_empty_cells_for_missing_points() {
+        let joints = vec!["nose".to_string(), "left_hip".to_string()];
+        let frames = vec![
+            frame(vec![Some([1.0, 2.0, 3.0]), None]),
+            frame(vec![Some([4.0, 5.0, 6.0]), Some([7.0, 8.0, 9.0])]),
+        ];
+        let mut out = Vec::new();
+        write_trc(
+            &mut out,
+            "take.trc",
+            &joints,
+            &frames,
+            60.0,
+            "m",
+            TrcAxes::Opensim,
+        )
+        .expect("write");
+        let text = String::from_utf8(out).expect("utf8");
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines[0], "PathFileType\t4\t(X/Y/Z)\ttake.trc");
+        assert_eq!(lines[2], "60\t60\t2\t2\tm\t60\t1\t2");
+        assert_eq!(lines[3], "Frame#\tTime\tnose\t\t\tleft_hip");
+        assert_eq!(lines[4], "\t\tX1\tY1\tZ1\tX2\tY2\tZ2");
+        assert_eq!(lines[5], "");
+        // OpenSim axes: (X, Y, Z) = world (y, z, x).
+        assert_eq!(lines[6], "1\t0\t2\t3\t1\t\t\t");
+        assert_eq!(lines[7].split('\t').count(), 8);
+        assert!(lines[7].starts_with("2\t0.016666"));
+    }
+
+    #[test]
+    fn camera_names_match_files_with_or_without_separators() {
+        assert_eq!(canonical("cam_01"), canonical("Cam01"));
+        assert_eq!(number_in("cam_03"), Some(3));
+        assert_eq!(number_in("cam03"), number_in("camera-3"));
+    }
+}
