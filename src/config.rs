@@ -58,6 +58,39 @@ pub struct ServeConfig {
     /// Seconds to wait for in-flight requests after SIGTERM / SIGINT.
     #[arg(long, env = "UPOSE3D_SHUTDOWN_GRACE_S", default_value_t = 30.0)]
     pub shutdown_grace_s: f64,
+    /// File of API keys, one per line (`#` comments). With any key configured,
+    /// requests need `Authorization: Bearer <key>`.
+    #[arg(long, env = "UPOSE3D_API_KEYS_FILE")]
+    pub api_keys_file: Option<PathBuf>,
+    /// API keys, comma-separated (the file is preferable: environments leak).
+    #[arg(
+        long,
+        env = "UPOSE3D_API_KEYS",
+        value_delimiter = ',',
+        hide_env_values = true
+    )]
+    pub api_keys: Vec<Secret>,
+    /// With API keys: also require one on /health/*, /metrics and /openapi.json
+    /// (open by default, for load balancers and scrapers).
+    #[arg(long, env = "UPOSE3D_AUTH_ALL", default_value_t = false)]
+    pub auth_all: bool,
+}
+
+/// A string that never appears in `Debug` output or logs.
+#[derive(Clone, PartialEq, Eq)]
+pub struct Secret(pub String);
+
+impl std::str::FromStr for Secret {
+    type Err = std::convert::Infallible;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(Self(s.to_string()))
+    }
+}
+
+impl std::fmt::Debug for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Secret(redacted)")
+    }
 }
 
 impl ServeConfig {

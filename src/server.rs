@@ -10,6 +10,7 @@ use thiserror::Error;
 use tokio::net::TcpListener;
 use tokio::sync::{oneshot, Notify};
 
+use crate::api::auth::{ApiKeys, AuthError};
 use crate::api::{self, AppState, Limits, LoadedModels};
 use crate::compiler::{Compiler, CompilerError};
 use crate::config::ServeConfig;
@@ -32,6 +33,8 @@ pub enum ServerError {
     Compiler(#[from] CompilerError),
     #[error("2D estimator: {0}")]
     Estimator(#[from] EstimatorError),
+    #[error("authentication: {0}")]
+    Auth(#[from] AuthError),
     #[error("model loading failed: {0}")]
     Models(#[from] ModelError),
     #[error("the model loader stopped unexpectedly: {message}")]
@@ -57,7 +60,16 @@ pub async fn serve(config: ServeConfig) -> Result<(), ServerError> {
         request_timeout: config.request_timeout(),
     };
     let rigs = RigStore::open(&config.data_dir)?;
-    let state = Arc::new(AppState::new(limits, rigs));
+    let list: Vec<String> = config.api_keys.iter().map(|k| k.0.clone()).collect();
+    let keys = ApiKeys::load(config.api_keys_file.as_deref(), &list)?;
+    if !keys.is_empty() {
+        tracing::info!(
+            keys = keys.len(),
+            ops_protected = config.auth_all,
+            "API keys required (Authorization: Bearer)"
+        );
+    }
+    let state = Arc::new(AppState::new(limits, rigs).with_auth(keys, config.auth_all));
     let addr = SocketAddr::new(config.host, config.port);
     let listener = TcpListener::bind(addr)
         .await

@@ -209,8 +209,7 @@ async fn unusable_views_are_left_out_with_a_warning_and_errors_name_the_field() 
             json_view(2, &images[1]),
             json_view(3, b"this is not an image"),
             json_view(4, &small),
-        ]}],
-        "options": {"method": "mle"}
+        ]}]
     });
     let (status, out) = post(&server, &body).await;
     assert_eq!(status, 200, "{out}");

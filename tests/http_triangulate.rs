@@ -6,52 +6,14 @@ mod common;
 
 use std::time::Duration;
 
-use common::{Server, ServerOptions};
+use common::{ring_cameras, views_of, Server, ServerOptions};
 use serde_json::{json, Value};
-use upose3d::camera::{Camera, CameraSpec};
-
-/// Three cameras on a circle of radius 4 m around the origin, looking at it, in mm.
-fn ring_cameras(count: usize) -> Vec<Value> {
-    (0..count)
-        .map(|i| {
-            let yaw = i as f64 * std::f64::consts::TAU / count as f64;
-            // Camera looks along -z of the world rotated by yaw about y.
-            json!({
-                "name": format!("cam{i:02}"), "width": 1920, "height": 1080,
-                "K": [[1100.0, 0.5, 960.0], [0.0, 1100.0, 540.0], [0.0, 0.0, 1.0]],
-                "distortion": {"model": "opencv", "coefficients": [-0.1, 0.02, 0.001, -0.001, 0.0]},
-                "rvec": [0.0, yaw, 0.0],
-                "t": [0.0, 0.0, 4000.0],
-                "units": "mm"
-            })
-        })
-        .collect()
-}
 
 const POINTS_MM: [[f64; 3]; 3] = [
     [0.0, 0.0, 0.0],
     [150.0, -300.0, 80.0],
     [-200.0, 400.0, -120.0],
 ];
-
-fn views_of(cameras: &[Value], points: &[[f64; 3]]) -> Vec<Value> {
-    cameras
-        .iter()
-        .map(|spec| {
-            let camera =
-                Camera::from_spec(&serde_json::from_value::<CameraSpec>(spec.clone()).unwrap())
-                    .unwrap();
-            let keypoints: Vec<Value> = points
-                .iter()
-                .map(|p| {
-                    let pixel = camera.project(&nalgebra::Vector3::from(*p)).unwrap();
-                    json!([pixel.x, pixel.y])
-                })
-                .collect();
-            json!({"camera": spec["name"], "keypoints": keypoints})
-        })
-        .collect()
-}
 
 fn request(method: &str) -> Value {
     let cameras = ring_cameras(3);

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use serde_json::Value;
 use upose3d::api::error::ErrorBody;
-use upose3d::api::types::{TriangulateRequest, TriangulateResponse};
+use upose3d::api::types::{PosesRequest, PosesResponse, TriangulateRequest, TriangulateResponse};
 
 fn repo_file(path: &str) -> String {
     let full = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(path);
@@ -37,16 +37,36 @@ fn json_blocks(markdown: &str) -> Vec<String> {
 }
 
 /// Decodes a document into whichever wire type its top-level keys say it is.
+/// A `/v1/poses` request: its views carry an `image` or name a `part`.
+fn is_poses_request(value: &Value) -> bool {
+    value["frames"].as_array().is_some_and(|frames| {
+        frames.iter().any(|f| {
+            f["views"].as_array().is_some_and(|views| {
+                views
+                    .iter()
+                    .any(|v| v.get("image").is_some() || v.get("part").is_some())
+            })
+        })
+    })
+}
+
 fn decode_wire(text: &str, origin: &str) -> Value {
     let value: Value =
         serde_json::from_str(text).unwrap_or_else(|e| panic!("{origin}: not JSON: {e}"));
     if value.get("error").is_some() {
         serde_json::from_value::<ErrorBody>(value.clone())
             .unwrap_or_else(|e| panic!("{origin}: ErrorBody: {e}"));
+    } else if is_poses_request(&value) {
+        let request: PosesRequest = serde_json::from_value(value.clone())
+            .unwrap_or_else(|e| panic!("{origin}: PosesRequest: {e}"));
+        assert!(!request.frames.is_empty(), "{origin}");
     } else if value.get("cameras").is_some() || value.get("rig").is_some() {
         let request: TriangulateRequest = serde_json::from_value(value.clone())
             .unwrap_or_else(|e| panic!("{origin}: TriangulateRequest: {e}"));
         assert!(!request.frames.is_empty(), "{origin}");
+    } else if value.get("views_2d").is_some() {
+        serde_json::from_value::<PosesResponse>(value.clone())
+            .unwrap_or_else(|e| panic!("{origin}: PosesResponse: {e}"));
     } else {
         serde_json::from_value::<TriangulateResponse>(value.clone())
             .unwrap_or_else(|e| panic!("{origin}: TriangulateResponse: {e}"));
@@ -68,6 +88,8 @@ fn design_examples_decode_into_the_wire_types() {
     for file in [
         "triangulate-request.json",
         "triangulate-response.json",
+        "poses-request.json",
+        "poses-response.json",
         "error.json",
     ] {
         decode_wire(&repo_file(&format!("docs/examples/{file}")), file);
@@ -106,6 +128,8 @@ fn proto_names_every_wire_field() {
     for file in [
         "triangulate-request.json",
         "triangulate-response.json",
+        "poses-request.json",
+        "poses-response.json",
         "error.json",
     ] {
         keys(
@@ -114,7 +138,7 @@ fn proto_names_every_wire_field() {
         );
     }
     // Maps (timing_ms) carry free keys, not fields.
-    for free in ["total", "dlt"] {
+    for free in ["total", "dlt", "mle", "compiler", "decode", "estimator2d"] {
         used.remove(free);
     }
     let missing: Vec<_> = used.difference(&fields).collect();

@@ -3,6 +3,7 @@
 //! and time limits). Handlers translate HTTP to the library and back; they hold
 //! no pose logic of their own.
 
+pub mod auth;
 pub mod error;
 mod middleware;
 pub mod openapi;
@@ -33,6 +34,7 @@ use crate::estimator::BlazePose;
 use crate::models::ModelRegistry;
 use crate::rigs::RigStore;
 use crate::telemetry::Telemetry;
+use auth::ApiKeys;
 use error::ApiError;
 
 /// Header carrying the request id, accepted from the client or generated.
@@ -55,6 +57,15 @@ pub struct AppState {
     registry: OnceLock<Arc<ModelRegistry>>,
     compiler: OnceLock<Option<Arc<Compiler>>>,
     blazepose: OnceLock<Option<Arc<BlazePose>>>,
+    auth: Option<Auth>,
+}
+
+/// Authentication settings: the keys, and whether health, metrics and the
+/// OpenAPI document need one too.
+#[derive(Debug, Clone)]
+pub struct Auth {
+    pub keys: Arc<ApiKeys>,
+    pub protect_ops: bool,
 }
 
 /// Everything the model loader hands over when the service becomes ready.
@@ -75,7 +86,22 @@ impl AppState {
             registry: OnceLock::new(),
             compiler: OnceLock::new(),
             blazepose: OnceLock::new(),
+            auth: None,
         }
+    }
+
+    /// Requires an API key on the routes (no keys: no authentication).
+    pub fn with_auth(mut self, keys: ApiKeys, protect_ops: bool) -> Self {
+        self.auth = (!keys.is_empty()).then(|| Auth {
+            keys: Arc::new(keys),
+            protect_ops,
+        });
+        self
+    }
+
+    /// The API keys, when authentication is on.
+    pub fn api_keys(&self) -> Option<&ApiKeys> {
+        self.auth.as_ref().map(|a| a.keys.as_ref())
     }
 
     /// Marks the service ready with its loaded models (once).
@@ -125,18 +151,35 @@ fn work_routes(state: &Arc<AppState>) -> Router<Arc<AppState>> {
             Arc::clone(state),
             middleware::limit_concurrency,
         ))
+        .merge(
+            Router::new()
+                .route("/v1/stats", get(ops::stats))
+                .route("/v1/models", get(ops::models)),
+        )
+        // Outermost: a request without a valid key takes no concurrency permit.
+        .route_layer(axum::middleware::from_fn_with_state(
+            Arc::clone(state),
+            auth::require_key,
+        ))
 }
 
-fn ops_routes() -> Router<Arc<AppState>> {
-    Router::new()
+/// Health, metrics and the OpenAPI document: open unless `--auth-all`.
+fn ops_routes(state: &Arc<AppState>) -> Router<Arc<AppState>> {
+    let routes = Router::new()
         .route("/health/live", get(ops::live))
         .route("/health/ready", get(ops::ready))
         .route("/v2/health/live", get(ops::v2_live))
         .route("/v2/health/ready", get(ops::v2_ready))
         .route("/metrics", get(ops::metrics))
-        .route("/v1/stats", get(ops::stats))
-        .route("/v1/models", get(ops::models))
-        .route("/openapi.json", get(openapi::openapi_json))
+        .route("/openapi.json", get(openapi::openapi_json));
+    if state.auth.as_ref().is_some_and(|a| a.protect_ops) {
+        routes.route_layer(axum::middleware::from_fn_with_state(
+            Arc::clone(state),
+            auth::require_key,
+        ))
+    } else {
+        routes
+    }
 }
 
 fn cors_layer(origins: &[String]) -> Option<CorsLayer> {
@@ -186,7 +229,7 @@ pub fn router(state: Arc<AppState>, cors_origins: &[String]) -> Router {
         tracing::info_span!("request", method = %request.method(), uri = %request.uri().path(), request_id = %id)
     });
     let mut app = Router::new()
-        .merge(ops_routes())
+        .merge(ops_routes(&state))
         .merge(work_routes(&state))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)

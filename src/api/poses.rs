@@ -9,7 +9,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::io::Cursor;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Request, State};
@@ -35,8 +35,9 @@ use crate::triangulate::MIN_VIEWS;
 pub const MAX_VIEW_IMAGES: usize = 256;
 /// Most pixels one image may have.
 pub const MAX_IMAGE_PIXELS: u64 = 40_000_000;
-/// Most decoded pixels one request may carry (about 240 MB of RGB).
-pub const MAX_REQUEST_PIXELS: u64 = 80_000_000;
+/// Most pixels one request may carry in all its images (decoding happens one
+/// frame at a time, so this bounds work, not memory: 48 frames of four 1088 × 1920 views).
+pub const MAX_REQUEST_PIXELS: u64 = 400_000_000;
 /// An image may differ from its camera's size by this fraction per axis (with a warning).
 pub const SIZE_TOLERANCE: f64 = 0.01;
 /// Default `keypoint_score_threshold`.
@@ -246,6 +247,29 @@ struct PosePlan {
     frames: Vec<Vec<Option<ViewImageInput>>>,
 }
 
+impl PosePlan {
+    /// Drops the rig's cameras that have no usable image in any frame: the 3D
+    /// stage (and the compiler's cross-view evidence) only covers cameras the
+    /// request saw.
+    fn keep_cameras_with_images(&mut self) {
+        let keep: Vec<bool> = (0..self.cameras.len())
+            .map(|c| self.frames.iter().any(|f| f[c].is_some()))
+            .collect();
+        let mut index = 0;
+        self.cameras.retain(|_| {
+            index += 1;
+            keep[index - 1]
+        });
+        for frame in &mut self.frames {
+            let mut index = 0;
+            frame.retain(|_| {
+                index += 1;
+                keep[index - 1]
+            });
+        }
+    }
+}
+
 fn plan(input: PosesInput, estimator_joints: &[String]) -> Result<PosePlan, ApiError> {
     if input.cameras.is_empty() {
         return Err(ApiError::invalid("cameras", "the rig has no camera"));
@@ -345,14 +369,10 @@ fn size_check(camera: &Camera, (width, height): (u32, u32)) -> Result<Option<Str
     }
 }
 
-/// Checks sizes and the pixel budget from the headers, then decodes every usable
-/// image in parallel. Unusable views are dropped with a warning.
-async fn decode_images(
-    plan: &mut PosePlan,
-    warnings: &mut Vec<String>,
-) -> Result<Vec<Vec<Option<ViewImage>>>, ApiError> {
+/// Checks every image's size against its camera and the pixel budget from the
+/// headers alone; a view that cannot be used is dropped with a warning.
+fn check_images(plan: &mut PosePlan, warnings: &mut Vec<String>) -> Result<(), ApiError> {
     let mut total_pixels = 0u64;
-    let mut jobs = Vec::new();
     for (f, frame) in plan.frames.iter_mut().enumerate() {
         for (c, slot) in frame.iter_mut().enumerate() {
             let Some(view) = slot.as_ref() else { continue };
@@ -379,7 +399,6 @@ async fn decode_images(
                     if let Some(w) = warning {
                         warnings.push(format!("frame {f}, camera {}: {w}", camera.name()));
                     }
-                    jobs.push((f, c, view.source.clone(), view.bbox));
                 }
                 Err(reason) => {
                     warnings.push(format!(
@@ -396,27 +415,38 @@ async fn decode_images(
             "{total_pixels} pixels in all images; at most {MAX_REQUEST_PIXELS} per request"
         )));
     }
+    Ok(())
+}
+
+/// Decodes one frame's views in parallel (camera order); a view that fails is
+/// dropped with a warning.
+async fn decode_frame(
+    plan: &PosePlan,
+    f: usize,
+    warnings: &mut Vec<String>,
+) -> Result<Vec<Option<ViewImage>>, ApiError> {
+    let jobs: Vec<(usize, ImageSource, Option<[f64; 4]>)> = plan.frames[f]
+        .iter()
+        .enumerate()
+        .filter_map(|(c, v)| v.as_ref().map(|v| (c, v.source.clone(), v.bbox)))
+        .collect();
     let decoded = tokio::task::spawn_blocking(move || {
         jobs.into_par_iter()
-            .map(|(f, c, source, bbox)| {
+            .map(|(c, source, bbox)| {
                 let image = match source {
                     ImageSource::Decoded(image) => Ok(image),
                     ImageSource::Encoded(bytes) => decode_rgb(&bytes).map(Arc::new),
                 };
-                (f, c, image, bbox)
+                (c, image, bbox)
             })
             .collect::<Vec<_>>()
     })
     .await
     .map_err(|e| ApiError::internal(format!("image decoding task failed: {e}")))?;
-    let mut images: Vec<Vec<Option<ViewImage>>> = plan
-        .frames
-        .iter()
-        .map(|frame| frame.iter().map(|_| None).collect())
-        .collect();
-    for (f, c, image, bbox) in decoded {
+    let mut images: Vec<Option<ViewImage>> = (0..plan.cameras.len()).map(|_| None).collect();
+    for (c, image, bbox) in decoded {
         match image {
-            Ok(image) => images[f][c] = Some(ViewImage { image, bbox }),
+            Ok(image) => images[c] = Some(ViewImage { image, bbox }),
             Err(reason) => warnings.push(format!(
                 "frame {f}, camera {}: view left out: the image does not decode: {reason}",
                 plan.cameras[c].name()
@@ -440,16 +470,30 @@ fn decode_rgb(bytes: &[u8]) -> Result<RgbImage, String> {
         .map_err(|e| e.to_string())
 }
 
+/// Seconds the 2D stage spent decoding and estimating.
+#[derive(Default)]
+struct Stage2dTimes {
+    decode: Duration,
+    estimate: Duration,
+}
+
 /// The 2D pose of every view of every frame (camera order), frame by frame so
-/// each camera's crop can follow the previous frame's landmarks.
+/// each camera's crop can follow the previous frame's landmarks. Images are
+/// decoded one frame at a time, so memory holds one frame of pixels.
 async fn estimate_2d(
     blazepose: &BlazePose,
-    images: &[Vec<Option<ViewImage>>],
-    cameras: usize,
-) -> Result<Vec<Vec<Option<ViewPose>>>, ApiError> {
+    plan: &PosePlan,
+    warnings: &mut Vec<String>,
+) -> Result<(Vec<Vec<Option<ViewPose>>>, Stage2dTimes), ApiError> {
+    let cameras = plan.cameras.len();
+    let mut times = Stage2dTimes::default();
     let mut tracker = Tracker::new(cameras);
-    let mut out = Vec::with_capacity(images.len());
-    for frame in images {
+    let mut out = Vec::with_capacity(plan.frames.len());
+    for f in 0..plan.frames.len() {
+        let started = Instant::now();
+        let frame = decode_frame(plan, f, warnings).await?;
+        times.decode += started.elapsed();
+        let started = Instant::now();
         let tracked = tracker.crops();
         let present: Vec<usize> = (0..cameras).filter(|&c| frame[c].is_some()).collect();
         let batch: Vec<Arc<RgbImage>> = present
@@ -482,8 +526,9 @@ async fn estimate_2d(
             .collect();
         tracker.update(&for_tracker);
         out.push(by_camera);
+        times.estimate += started.elapsed();
     }
-    Ok(out)
+    Ok((out, times))
 }
 
 /// Whether a 2D keypoint goes into the 3D solve.
@@ -607,18 +652,17 @@ pub async fn estimate_poses(
     let mut warnings = Vec::new();
     let mut timing_ms = BTreeMap::new();
 
-    let stage = Instant::now();
-    let images = decode_images(&mut plan, &mut warnings).await?;
-    record(state, &mut timing_ms, "decode", stage);
-
-    let stage = Instant::now();
-    let poses = estimate_2d(&blazepose, &images, plan.cameras.len()).await?;
-    record(state, &mut timing_ms, "estimator2d", stage);
+    check_images(&mut plan, &mut warnings)?;
+    plan.keep_cameras_with_images();
+    let (poses, times) = estimate_2d(&blazepose, &plan, &mut warnings).await?;
+    record(state, &mut timing_ms, "decode", times.decode);
+    record(state, &mut timing_ms, "estimator2d", times.estimate);
 
     let frames = clip_keypoints(&plan, &poses, keypoint_threshold, pose_threshold);
     warn_thin_frames(&plan, &poses, pose_threshold, &mut warnings);
     let (frames_out, refined) = if plan.cameras.len() < MIN_VIEWS {
-        warnings.push("fewer than 2 cameras: 2D results only, 3D is null".into());
+        warnings
+            .push("fewer than 2 cameras with a usable image: 2D results only, 3D is null".into());
         (null_frames(frames.len(), plan.joints.len()), None)
     } else {
         let clip = Clip {
@@ -657,8 +701,7 @@ pub async fn estimate_poses(
     })
 }
 
-fn record(state: &AppState, timing_ms: &mut BTreeMap<String, f64>, stage: &str, since: Instant) {
-    let elapsed = since.elapsed();
+fn record(state: &AppState, timing_ms: &mut BTreeMap<String, f64>, stage: &str, elapsed: Duration) {
     state.telemetry.record_stage(stage, elapsed);
     timing_ms.insert(stage.to_string(), elapsed.as_secs_f64() * 1e3);
 }

@@ -9,6 +9,9 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
+use serde_json::{json, Value};
+use upose3d::camera::{Camera, CameraSpec};
+
 /// How long a test waits for the server to report its address.
 pub const START_TIMEOUT: Duration = Duration::from_secs(60);
 const LISTEN_MARKER: &str = "listening on http://";
@@ -223,4 +226,42 @@ pub fn run_to_exit(
         String::from_utf8_lossy(&output.stderr)
     );
     (output.status, text)
+}
+
+/// `count` cameras on a circle of radius 4 m around the origin, looking at it, in mm.
+pub fn ring_cameras(count: usize) -> Vec<Value> {
+    (0..count)
+        .map(|i| {
+            let yaw = i as f64 * std::f64::consts::TAU / count as f64;
+            // Camera looks along -z of the world rotated by yaw about y.
+            json!({
+                "name": format!("cam{i:02}"), "width": 1920, "height": 1080,
+                "K": [[1100.0, 0.5, 960.0], [0.0, 1100.0, 540.0], [0.0, 0.0, 1.0]],
+                "distortion": {"model": "opencv", "coefficients": [-0.1, 0.02, 0.001, -0.001, 0.0]},
+                "rvec": [0.0, yaw, 0.0],
+                "t": [0.0, 0.0, 4000.0],
+                "units": "mm"
+            })
+        })
+        .collect()
+}
+
+/// Each camera's exact projections of `points` as a `/v1/triangulate` view.
+pub fn views_of(cameras: &[Value], points: &[[f64; 3]]) -> Vec<Value> {
+    cameras
+        .iter()
+        .map(|spec| {
+            let camera =
+                Camera::from_spec(&serde_json::from_value::<CameraSpec>(spec.clone()).unwrap())
+                    .unwrap();
+            let keypoints: Vec<Value> = points
+                .iter()
+                .map(|p| {
+                    let pixel = camera.project(&nalgebra::Vector3::from(*p)).unwrap();
+                    json!([pixel.x, pixel.y])
+                })
+                .collect();
+            json!({"camera": spec["name"], "keypoints": keypoints})
+        })
+        .collect()
 }
