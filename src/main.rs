@@ -112,6 +112,13 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
             .context("cannot tell the calibration format; give --format")?,
     };
     let specs = calib::import(format, &[(file_name.as_str(), bytes.as_slice())])?;
+    if specs.iter().all(|s| s.units.is_none()) {
+        eprintln!(
+            "warning: the {} calibration does not state its units; the output says `unknown` \
+             (a Pose2Sim calibration is in metres: --format pose2sim)",
+            format.name()
+        );
+    }
     let cameras = cameras_from_specs(&specs)?;
     let sources = take::match_sources(&args.input, &cameras)?;
     for (camera, source) in cameras.iter().zip(&sources) {

@@ -110,7 +110,7 @@ pub async fn poses(
 }
 
 /// Reads every part of a multipart body: the `metadata` JSON and the image parts by name.
-async fn read_multipart(
+pub async fn read_multipart(
     mut form: Multipart,
 ) -> Result<(PosesRequest, Option<HashMap<String, Bytes>>), ApiError> {
     let mut metadata = None;
@@ -152,7 +152,7 @@ async fn read_multipart(
 }
 
 /// The images of every view: inline base64 (JSON) or the named part (multipart).
-fn gather_images(
+pub fn gather_images(
     request: PosesRequest,
     cameras: Vec<CameraSpec>,
     mut parts: Option<HashMap<String, Bytes>>,
@@ -343,7 +343,7 @@ fn plan(input: PosesInput, estimator_joints: &[String]) -> Result<PosePlan, ApiE
 }
 
 /// The image's size from its header, without decoding it.
-fn encoded_dimensions(bytes: &[u8]) -> Result<(u32, u32), String> {
+pub fn encoded_dimensions(bytes: &[u8]) -> Result<(u32, u32), String> {
     image::ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| e.to_string())?
@@ -457,7 +457,7 @@ async fn decode_frame(
 }
 
 /// Decodes JPEG or PNG bytes to RGB, with allocation limits.
-fn decode_rgb(bytes: &[u8]) -> Result<RgbImage, String> {
+pub fn decode_rgb(bytes: &[u8]) -> Result<RgbImage, String> {
     let mut reader = image::ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| e.to_string())?;

@@ -196,6 +196,23 @@ pub async fn solve_clip(
     ))
 }
 
+/// `dlt`, `ransac` or `mle` on a validated clip, on the calling thread (no
+/// compiler, no telemetry): the offline and fuzzing entry to the solvers.
+pub fn solve_without_compiler(
+    clip: &Clip,
+    options: &TriangulateOptions,
+) -> Result<Vec<FrameOutput>, ApiError> {
+    let solve = solver_for(options)?;
+    if matches!(solve, Solve::Upose3d { .. }) {
+        return Err(ApiError::invalid(
+            "options.method",
+            "`upose3d` needs the compiler: use solve_clip",
+        ));
+    }
+    let min_views = options.min_views.unwrap_or(triangulate::MIN_VIEWS);
+    run_solver(clip, &solve, min_views, None)
+}
+
 /// Runs the solver over the clip and formats every frame.
 fn run_solver(
     clip: &Clip,

@@ -212,7 +212,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         # 1. upose3d run.
-        cmd = [str(args.binary), "run", "--input", str(videos), "--calibration", str(calib),
+        cmd = [str(args.binary), "run", "--input", str(videos), "--calibration", str(calib), "--format", "pose2sim",
                "--out", str(tmp / "run"), "--name", "s00", "--models", str(args.models)]
         started = time.perf_counter()
         proc = subprocess.run(cmd, capture_output=True, text=True, cwd=paths.REPO_ROOT)
@@ -225,7 +225,7 @@ def main() -> int:
         T = len(run_out["frames"])
         ref, ref_joints = pose2sim_reference(args.data, T)
         report["upose3d_run"] = {
-            "command": "upose3d run --input <s00>/videos --calibration <s00>/Calib_qualisys.toml --out OUT --name s00",
+            "command": "upose3d run --input <s00>/videos --calibration <s00>/Calib_qualisys.toml --format pose2sim --out OUT --name s00",
             "wall_seconds": wall,
             "timing_s": run_out["timing_s"],
             "trc_header": trc_text.splitlines()[:3],
