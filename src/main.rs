@@ -15,7 +15,7 @@ use upose3d::calib::{self, CalibFormat};
 use upose3d::camera::cameras_from_specs;
 use upose3d::compiler::Compiler;
 use upose3d::config::ServeConfig;
-use upose3d::estimator::BlazePose;
+use upose3d::estimator::{BlazePose, MirrorCheck};
 use upose3d::models::{ModelRegistry, RegistryOptions};
 use upose3d::rigs::RigStore;
 use upose3d::runtime::{init_ort, locate_ort_library};
@@ -195,11 +195,21 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         .map(FrameReader::open)
         .collect::<Result<Vec<_>, _>>()?;
     let two_d_started = Instant::now();
-    let frames_2d = take::estimate_take_2d(&blazepose, &mut readers, args.max_frames, |done| {
-        progress(done, total, two_d_started.elapsed().as_secs_f64())
-    })
-    .await?;
+    let mirror = MirrorCheck::new(&cameras, &blazepose.joints);
+    let take_2d =
+        take::estimate_take_2d(&blazepose, &mirror, &mut readers, args.max_frames, |done| {
+            progress(done, total, two_d_started.elapsed().as_secs_f64())
+        })
+        .await?;
     eprintln!();
+    let relabelled: usize = take_2d.mirrored_views.iter().map(|(_, v)| v.len()).sum();
+    if relabelled > 0 {
+        eprintln!(
+            "  {relabelled} view(s) in {} frame(s) had mirrored left/right labels and were relabelled",
+            take_2d.mirrored_views.len()
+        );
+    }
+    let frames_2d = take_2d.frames;
     drop(readers);
     if frames_2d.is_empty() {
         bail!("no frame was read from {}", args.input.display());

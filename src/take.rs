@@ -14,11 +14,12 @@ use image::RgbImage;
 use serde::Serialize;
 use thiserror::Error;
 
+use crate::api::poses::relabel_mirrored;
 use crate::api::triangulate::{rig_units, solve_clip, Clip};
 use crate::api::types::{FrameOutput, Method, TriangulateOptions};
 use crate::api::AppState;
 use crate::camera::{cameras_from_specs, Camera, CameraSpec};
-use crate::estimator::{BlazePose, Keypoint2d, Tracker};
+use crate::estimator::{BlazePose, Keypoint2d, MirrorCheck, Tracker, ViewPose};
 use crate::triangulate::mle::{Solver3d, ViewKeypoints, DEFAULT_SIGMA_PX};
 
 /// Image files an image-sequence folder may hold.
@@ -339,23 +340,37 @@ pub struct TakeOutput {
 }
 
 /// The 2D results of one frame kept for the solve: per camera, the 33 keypoints.
-type Frame2d = Vec<Option<Vec<Keypoint2d>>>;
+pub type Frame2d = Vec<Option<Vec<Keypoint2d>>>;
+
+/// The 2D stage of a take: every frame, and the views relabelled as mirrored.
+pub struct Take2d {
+    pub frames: Vec<Frame2d>,
+    /// `(frame, cameras)` whose left/right labels were mirrored and swapped back.
+    pub mirrored_views: Vec<(usize, Vec<usize>)>,
+}
 
 /// Runs the 2D stage over every frame of every camera, tracking per camera.
 pub async fn estimate_take_2d(
     blazepose: &BlazePose,
+    mirror: &MirrorCheck,
     readers: &mut [FrameReader],
     max_frames: Option<usize>,
     mut progress: impl FnMut(usize),
-) -> Result<Vec<Frame2d>, TakeError> {
+) -> Result<Take2d, TakeError> {
     let mut tracker = Tracker::new(readers.len());
     let mut frames = Vec::new();
+    let mut mirrored_views = Vec::new();
     while max_frames.is_none_or(|m| frames.len() < m) {
         let mut images = Vec::with_capacity(readers.len());
         for reader in readers.iter_mut() {
             match reader.next_frame() {
                 Some(frame) => images.push(Arc::new(frame?)),
-                None => return Ok(frames),
+                None => {
+                    return Ok(Take2d {
+                        frames,
+                        mirrored_views,
+                    })
+                }
             }
         }
         let poses = blazepose
@@ -363,15 +378,27 @@ pub async fn estimate_take_2d(
             .await
             .map_err(|e| TakeError::Estimator(e.to_string()))?;
         tracker.update(&poses);
+        let mut poses: Vec<Option<ViewPose>> = poses.into_iter().map(Some).collect();
+        let mirrored = relabel_mirrored(mirror, &mut poses);
+        if !mirrored.is_empty() {
+            mirrored_views.push((frames.len(), mirrored));
+        }
         frames.push(
             poses
                 .iter()
-                .map(|p| p.person().map(|p| p.keypoints.clone()))
+                .map(|p| {
+                    p.as_ref()
+                        .and_then(ViewPose::person)
+                        .map(|p| p.keypoints.clone())
+                })
                 .collect(),
         );
         progress(frames.len());
     }
-    Ok(frames)
+    Ok(Take2d {
+        frames,
+        mirrored_views,
+    })
 }
 
 /// The 3D stage's clip from the 2D results.

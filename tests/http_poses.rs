@@ -119,6 +119,15 @@ async fn four_real_views_give_a_plausible_skeleton_as_json_and_as_multipart() {
             "timing {stage}: {out}"
         );
     }
+    // BlazePose labels the body mirrored in cam_02 on this frame; the other three
+    // views outvote it and the labels are swapped back.
+    assert!(
+        warnings(&out)
+            .iter()
+            .any(|w| w.contains("cam_02") && w.contains("mirrored")),
+        "{:?}",
+        warnings(&out)
+    );
     // cam_01 and cam_02 are 1080 px wide where the calibration says 1088.
     assert!(
         warnings(&out)

@@ -27,7 +27,9 @@ use super::triangulate::{
 use super::types::{FrameOutput, PosesOptions, PosesRequest, PosesResponse, Solver, View2dOutput};
 use super::AppState;
 use crate::camera::{cameras_from_specs, Camera, CameraSpec};
-use crate::estimator::{BlazePose, CropRequest, Keypoint2d, RoiSource, Tracker, ViewPose};
+use crate::estimator::{
+    BlazePose, CropRequest, Keypoint2d, MirrorCheck, RoiSource, Tracker, ViewPose,
+};
 use crate::triangulate::mle::{Solver3d, ViewKeypoints, DEFAULT_SIGMA_PX};
 use crate::triangulate::MIN_VIEWS;
 
@@ -488,6 +490,7 @@ async fn estimate_2d(
     let cameras = plan.cameras.len();
     let mut times = Stage2dTimes::default();
     let mut tracker = Tracker::new(cameras);
+    let mirror = MirrorCheck::new(&plan.cameras, &blazepose.joints);
     let mut out = Vec::with_capacity(plan.frames.len());
     for f in 0..plan.frames.len() {
         let started = Instant::now();
@@ -515,6 +518,12 @@ async fn estimate_2d(
         for (&c, pose) in present.iter().zip(poses) {
             by_camera[c] = Some(pose);
         }
+        for c in relabel_mirrored(&mirror, &mut by_camera) {
+            warnings.push(format!(
+                "frame {f}, camera {}: left/right labels mirrored against the other views; relabelled",
+                plan.cameras[c].name()
+            ));
+        }
         let for_tracker: Vec<ViewPose> = by_camera
             .iter()
             .map(|p| {
@@ -529,6 +538,25 @@ async fn estimate_2d(
         times.estimate += started.elapsed();
     }
     Ok((out, times))
+}
+
+/// Relabels the views whose 2D pose is mirrored against the other views; returns them.
+pub fn relabel_mirrored(mirror: &MirrorCheck, poses: &mut [Option<ViewPose>]) -> Vec<usize> {
+    let keypoints: Vec<Option<Vec<Keypoint2d>>> = poses
+        .iter()
+        .map(|p| {
+            p.as_ref()
+                .and_then(ViewPose::person)
+                .map(|p| p.keypoints.clone())
+        })
+        .collect();
+    let mirrored = mirror.mirrored(&keypoints);
+    for &c in &mirrored {
+        if let Some(ViewPose::Person(person)) = poses[c].as_mut() {
+            mirror.relabel(&mut person.keypoints);
+        }
+    }
+    mirrored
 }
 
 /// Whether a 2D keypoint goes into the 3D solve.

@@ -9,6 +9,7 @@ pub mod blazepose;
 pub mod detector;
 pub mod image;
 pub mod landmarks;
+pub mod mirror;
 pub mod rle;
 pub mod roi;
 pub mod sigma;
@@ -19,6 +20,7 @@ use nalgebra::Vector2;
 use thiserror::Error;
 
 pub use blazepose::{BlazePose, CropRequest, PersonPose, RoiSource, Tracker, ViewPose};
+pub use mirror::MirrorCheck;
 pub use rle::RleEstimator;
 pub use roi::Roi;
 pub use sigma::{SigmaCalibration, SigmaError};
