@@ -377,7 +377,7 @@ pub async fn estimate_take_2d(
             .estimate(&images, &tracker.crops())
             .await
             .map_err(|e| TakeError::Estimator(e.to_string()))?;
-        tracker.update(&poses);
+        tracker.update(poses.iter().map(Some));
         let mut poses: Vec<Option<ViewPose>> = poses.into_iter().map(Some).collect();
         let mirrored = relabel_mirrored(mirror, &mut poses);
         if !mirrored.is_empty() {

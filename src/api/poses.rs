@@ -524,16 +524,7 @@ async fn estimate_2d(
                 plan.cameras[c].name()
             ));
         }
-        let for_tracker: Vec<ViewPose> = by_camera
-            .iter()
-            .map(|p| {
-                p.clone().unwrap_or(ViewPose::NoPerson {
-                    reason: "no image",
-                    pose_score: None,
-                })
-            })
-            .collect();
-        tracker.update(&for_tracker);
+        tracker.update(by_camera.iter().map(Option::as_ref));
         out.push(by_camera);
         times.estimate += started.elapsed();
     }

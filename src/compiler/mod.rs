@@ -4,14 +4,13 @@
 //! `sigma′` back to undistorted pixels of each reference view. It also owns the
 //! compiler's RLE flow (tabulated once at load) that the MLE's compiler branch uses.
 
-use std::path::Path;
 use std::sync::Arc;
 
 use ndarray::{Array4, Array5, ArrayD, Axis};
 use thiserror::Error;
 
 use crate::camera::Camera;
-use crate::density::{DensityError, FlowTable, RealNvp, ResidualModel, TableSpec};
+use crate::density::{DensityError, ResidualModel};
 use crate::models::{KindDetails, LoadedModel, ModelError, ModelKind, ModelRegistry};
 use crate::triangulate::mle::{CompilerKeypoint, ViewKeypoints};
 use crate::triangulate::{build_point_clouds, TriangulateError, POINT_FEATURES};
@@ -75,23 +74,13 @@ impl Compiler {
                 "point_features {point_features:?}, this server builds {POINT_FEATURES:?}"
             )));
         }
-        let density = match &model.metadata.flow {
-            Some(flow) => {
-                let path = model.path.parent().unwrap_or(Path::new(".")).join(flow);
-                let flow = RealNvp::from_file(&path).map_err(|source| CompilerError::Flow {
+        let density =
+            crate::density::rle_density(model.flow_path().as_deref()).map_err(|source| {
+                CompilerError::Flow {
                     model: model.name.clone(),
                     source,
-                })?;
-                let scale = flow.q_scale;
-                ResidualModel::Rle {
-                    scale,
-                    flow: Arc::new(FlowTable::new(flow, TableSpec::default())),
                 }
-            }
-            None => ResidualModel::Laplace {
-                scale: crate::density::RLE_LAPLACE_SCALE,
-            },
-        };
+            })?;
         Ok(Self {
             window: *window,
             joints: model.metadata.joint_names.clone(),

@@ -34,3 +34,20 @@ impl DensityError {
         }
     }
 }
+
+/// The density of a model's RLE residual: its RealNVP flow read from `flow_path`
+/// and tabulated, or the Laplace base alone for a model without a flow file.
+pub fn rle_density(flow_path: Option<&std::path::Path>) -> Result<ResidualModel, DensityError> {
+    match flow_path {
+        Some(path) => {
+            let flow = RealNvp::from_file(path)?;
+            Ok(ResidualModel::Rle {
+                scale: flow.q_scale,
+                flow: std::sync::Arc::new(FlowTable::new(flow, TableSpec::default())),
+            })
+        }
+        None => Ok(ResidualModel::Laplace {
+            scale: RLE_LAPLACE_SCALE,
+        }),
+    }
+}

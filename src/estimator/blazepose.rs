@@ -8,12 +8,11 @@ use std::sync::Arc;
 
 use image::RgbImage;
 use nalgebra::Vector2;
-use ndarray::{ArrayD, IxDyn};
-use rayon::prelude::*;
+use ndarray::ArrayD;
 use serde::Serialize;
 
 use super::detector::{self, Detection, DETECTOR_INPUT, REGRESSOR_VALUES};
-use super::image::{warp, write_input, Border, CHANNELS};
+use super::image::{input_batch, Affine, Border};
 use super::landmarks::{self, Landmark, BODY_LANDMARKS, LANDMARK_INPUT, MIN_POSE_SCORE};
 use super::roi::Roi;
 use super::sigma::{calibration_path, SigmaCalibration};
@@ -114,11 +113,12 @@ impl Tracker {
             .collect()
     }
 
-    /// Takes this frame's results; a view without a pose is detected afresh next frame.
-    pub fn update(&mut self, poses: &[ViewPose]) {
+    /// Takes this frame's results, one per view (`None`: no image); a view
+    /// without a pose is detected afresh next frame.
+    pub fn update<'a>(&mut self, poses: impl IntoIterator<Item = Option<&'a ViewPose>>) {
         self.rois = poses
-            .iter()
-            .map(|p| p.person().and_then(|p| p.next_roi))
+            .into_iter()
+            .map(|p| p.and_then(ViewPose::person).and_then(|p| p.next_roi))
             .collect();
     }
 }
@@ -452,21 +452,13 @@ pub fn letterbox_roi(width: u32, height: u32) -> Roi {
     }
 }
 
-fn batch_tensor(
-    count: usize,
+fn batch(
+    crops: Vec<(Arc<RgbImage>, Affine)>,
     pre: &Preprocessing,
-    fill: impl Fn(usize, &mut [f32]) + Sync,
+    border: Border,
 ) -> Result<ArrayD<f32>, EstimatorError> {
-    let [h, w] = pre.input_size;
-    let row = h * w * CHANNELS;
-    let mut data = vec![0.0f32; count * row];
-    data.par_chunks_mut(row)
-        .enumerate()
-        .for_each(|(i, out)| fill(i, out));
-    ArrayD::from_shape_vec(IxDyn(&[count, h, w, CHANNELS]), data).map_err(|e| {
-        EstimatorError::Input {
-            message: e.to_string(),
-        }
+    input_batch(&crops, pre, border).map_err(|e| EstimatorError::Input {
+        message: e.to_string(),
     })
 }
 
@@ -475,18 +467,17 @@ pub fn letterboxed_batch(
     images: &[Arc<RgbImage>],
     pre: &Preprocessing,
 ) -> Result<ArrayD<f32>, EstimatorError> {
-    batch_tensor(images.len(), pre, |i, out| {
-        let image = &images[i];
-        let roi = letterbox_roi(image.width(), image.height());
-        let crop = warp(
-            image,
-            &roi.image_from_crop(DETECTOR_INPUT, DETECTOR_INPUT),
-            DETECTOR_INPUT,
-            DETECTOR_INPUT,
-            Border::Zero,
-        );
-        write_input(&crop, pre, out);
-    })
+    let crops = images
+        .iter()
+        .map(|image| {
+            let roi = letterbox_roi(image.width(), image.height());
+            (
+                Arc::clone(image),
+                roi.image_from_crop(DETECTOR_INPUT, DETECTOR_INPUT),
+            )
+        })
+        .collect();
+    batch(crops, pre, Border::Zero)
 }
 
 /// The landmark input for a batch of (image, ROI) crops.
@@ -494,15 +485,14 @@ pub fn cropped_batch(
     jobs: &[(Arc<RgbImage>, Roi)],
     pre: &Preprocessing,
 ) -> Result<ArrayD<f32>, EstimatorError> {
-    batch_tensor(jobs.len(), pre, |i, out| {
-        let (image, roi) = &jobs[i];
-        let crop = warp(
-            image,
-            &roi.image_from_crop(LANDMARK_INPUT, LANDMARK_INPUT),
-            LANDMARK_INPUT,
-            LANDMARK_INPUT,
-            Border::Replicate,
-        );
-        write_input(&crop, pre, out);
-    })
+    let crops = jobs
+        .iter()
+        .map(|(image, roi)| {
+            (
+                Arc::clone(image),
+                roi.image_from_crop(LANDMARK_INPUT, LANDMARK_INPUT),
+            )
+        })
+        .collect();
+    batch(crops, pre, Border::Replicate)
 }

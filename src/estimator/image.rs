@@ -4,8 +4,12 @@
 //! the crops equal those MediaPipe makes (`docs/blazepose.md` §1.1, §3.1), and
 //! the conversion of a crop to a model's input tensor.
 
+use std::sync::Arc;
+
 use image::RgbImage;
 use nalgebra::{Matrix2, Vector2};
+use ndarray::{ArrayD, IxDyn, ShapeError};
+use rayon::prelude::*;
 
 use crate::models::Preprocessing;
 
@@ -135,6 +139,33 @@ pub fn write_input(crop: &[u8], preprocessing: &Preprocessing, out: &mut [f32]) 
             out[index] = (f32::from(value) / CHANNEL_MAX - mean) / std;
         }
     }
+}
+
+/// The model input for a batch of crops `(image, image_from_crop)`, each the
+/// size of the model input, sampled with `border` and normalized; shaped
+/// `[N, H, W, 3]` or `[N, 3, H, W]` after the model's layout. Crops run in parallel.
+pub fn input_batch(
+    crops: &[(Arc<RgbImage>, Affine)],
+    preprocessing: &Preprocessing,
+    border: Border,
+) -> Result<ArrayD<f32>, ShapeError> {
+    let [height, width] = preprocessing.input_size;
+    let row = height * width * CHANNELS;
+    let mut data = vec![0.0f32; crops.len() * row];
+    data.par_chunks_mut(row).enumerate().for_each(|(i, out)| {
+        let (image, affine) = &crops[i];
+        write_input(
+            &warp(image, affine, width, height, border),
+            preprocessing,
+            out,
+        );
+    });
+    let shape = if preprocessing.layout == "NCHW" {
+        [crops.len(), CHANNELS, height, width]
+    } else {
+        [crops.len(), height, width, CHANNELS]
+    };
+    ArrayD::from_shape_vec(IxDyn(&shape), data)
 }
 
 #[cfg(test)]

@@ -72,24 +72,24 @@ fn window_moments(heatmap: &[f32], k: usize, normalized: Vector2<f64>) -> Option
     let off = (HEATMAP_KERNEL - 1) / 2;
     let rows = row.saturating_sub(off)..(row + off + 1).min(HEATMAP_SIDE);
     let cols = col.saturating_sub(off)..(col + off + 1).min(HEATMAP_SIDE);
-    let cells: Vec<(f64, f64, f64)> = rows
-        .flat_map(|r| cols.clone().map(move |c| (r, c)))
-        .map(|(r, c)| {
-            let logit = heatmap[(r * HEATMAP_SIDE + c) * LANDMARK_ROWS + k];
-            (c as f64, r as f64, sigmoid(f64::from(logit)))
+    let cells = || {
+        rows.clone().flat_map(|r| {
+            cols.clone().map(move |c| {
+                let logit = heatmap[(r * HEATMAP_SIDE + c) * LANDMARK_ROWS + k];
+                (Vector2::new(c as f64, r as f64), sigmoid(f64::from(logit)))
+            })
         })
-        .collect();
-    let total: f64 = cells.iter().map(|c| c.2).sum();
-    let peak = cells.iter().map(|c| c.2).fold(0.0, f64::max);
+    };
+    let (total, peak, weighted) = cells().fold(
+        (0.0, 0.0_f64, Vector2::zeros()),
+        |(total, peak, weighted), (cell, w)| (total + w, peak.max(w), weighted + cell * w),
+    );
     if !(peak >= MIN_CONFIDENCE_TO_REFINE && total > 0.0) {
         return None;
     }
-    let mean = cells
-        .iter()
-        .fold(Vector2::zeros(), |m, &(c, r, w)| m + Vector2::new(c, r) * w)
-        / total;
-    let covariance = cells.iter().fold(Matrix2::zeros(), |s, &(c, r, w)| {
-        let d = Vector2::new(c, r) - mean;
+    let mean = weighted / total;
+    let covariance = cells().fold(Matrix2::zeros(), |s, (cell, w)| {
+        let d = cell - mean;
         s + d * d.transpose() * w
     }) / total;
     Some(WindowMoments {

@@ -5,18 +5,15 @@
 //! pixels) carried back to image pixels. The flow file beside the model gives
 //! the density the MLE's image branch uses for its keypoints.
 
-use std::path::Path;
 use std::sync::Arc;
 
 use image::RgbImage;
 use nalgebra::{Matrix2, Vector2};
-use ndarray::{ArrayD, IxDyn};
-use rayon::prelude::*;
 
-use super::image::{warp, write_input, Affine, Border, CHANNELS};
+use super::image::{input_batch, Affine, Border};
 use super::roi::BOX_ROI_SCALE;
 use super::{blocking, output_slice, EstimatorError, Keypoint2d};
-use crate::density::{FlowTable, RealNvp, ResidualModel, TableSpec, RLE_LAPLACE_SCALE};
+use crate::density::ResidualModel;
 use crate::models::{KindDetails, LoadedModel, ModelKind, ModelRegistry, Preprocessing};
 
 /// The family name in the model's metadata.
@@ -88,19 +85,8 @@ impl RleEstimator {
         let KindDetails::Estimator2d { preprocessing, .. } = &model.metadata.details else {
             return Err(fail("not a 2D estimator".into()));
         };
-        let density = match &model.metadata.flow {
-            Some(flow) => {
-                let path = model.path.parent().unwrap_or(Path::new(".")).join(flow);
-                let flow = RealNvp::from_file(&path).map_err(|e| fail(format!("flow: {e}")))?;
-                ResidualModel::Rle {
-                    scale: flow.q_scale,
-                    flow: Arc::new(FlowTable::new(flow, TableSpec::default())),
-                }
-            }
-            None => ResidualModel::Laplace {
-                scale: RLE_LAPLACE_SCALE,
-            },
-        };
+        let density = crate::density::rle_density(model.flow_path().as_deref())
+            .map_err(|e| fail(format!("flow: {e}")))?;
         Ok(Self {
             input: preprocessing.clone(),
             joints: model.metadata.joint_names.clone(),
@@ -123,7 +109,11 @@ impl RleEstimator {
             .collect();
         let affines: Vec<Affine> = crops.iter().map(|c| c.1).collect();
         let pre = self.input.clone();
-        let input = blocking(move || crop_batch(&crops, &pre)).await??;
+        let input = blocking(move || input_batch(&crops, &pre, Border::Zero))
+            .await?
+            .map_err(|e| EstimatorError::Input {
+                message: e.to_string(),
+            })?;
         let name = self
             .model
             .inputs
@@ -175,28 +165,6 @@ pub fn decode(mu: &[f32], sigma: &[f32], image_from_crop: &Affine) -> Vec<Keypoi
             }
         })
         .collect()
-}
-
-fn crop_batch(
-    crops: &[(Arc<RgbImage>, Affine)],
-    pre: &Preprocessing,
-) -> Result<ArrayD<f32>, EstimatorError> {
-    let [h, w] = pre.input_size;
-    let row = h * w * CHANNELS;
-    let mut data = vec![0.0f32; crops.len() * row];
-    data.par_chunks_mut(row).enumerate().for_each(|(i, out)| {
-        let (image, affine) = &crops[i];
-        let crop = warp(image, affine, w, h, Border::Zero);
-        write_input(&crop, pre, out);
-    });
-    let shape = if pre.layout == "NCHW" {
-        [crops.len(), CHANNELS, h, w]
-    } else {
-        [crops.len(), h, w, CHANNELS]
-    };
-    ArrayD::from_shape_vec(IxDyn(&shape), data).map_err(|e| EstimatorError::Input {
-        message: e.to_string(),
-    })
 }
 
 #[cfg(test)]

@@ -44,6 +44,16 @@ pub struct LoadedModel {
     pub pool: Arc<SessionPool>,
 }
 
+impl LoadedModel {
+    /// The path of the model's flow file (metadata `flow`, beside the model), if any.
+    pub fn flow_path(&self) -> Option<PathBuf> {
+        self.metadata
+            .flow
+            .as_ref()
+            .map(|flow| self.path.parent().unwrap_or(Path::new(".")).join(flow))
+    }
+}
+
 /// Every model of the model directory, by name.
 #[derive(Default)]
 pub struct ModelRegistry {
