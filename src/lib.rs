@@ -12,6 +12,7 @@ pub mod compiler;
 pub mod config;
 pub mod density;
 pub mod estimator;
+pub mod eval;
 pub mod models;
 pub mod rigs;
 pub mod runtime;

@@ -1,5 +1,6 @@
 //! The `upose3d` binary: `serve` runs the HTTP server; `run` processes a
-//! recorded take offline (videos or image sequences plus a calibration file).
+//! recorded take offline (videos or image sequences plus a calibration file);
+//! `eval` runs the benchmark harness (`upose3d::eval`).
 
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -16,6 +17,7 @@ use upose3d::camera::cameras_from_specs;
 use upose3d::compiler::Compiler;
 use upose3d::config::ServeConfig;
 use upose3d::estimator::{BlazePose, MirrorCheck};
+use upose3d::eval::{plot, report, run_eval, BenchSet, EvalConfig, EvalMethod, EvalReport};
 use upose3d::models::{ModelRegistry, RegistryOptions};
 use upose3d::rigs::RigStore;
 use upose3d::runtime::{init_ort, locate_ort_library};
@@ -41,6 +43,59 @@ enum Command {
     /// Process a recorded take: one video or image folder per camera plus a
     /// calibration file in; `<name>.json` and `<name>.trc` out.
     Run(RunArgs),
+    /// Benchmark: the held-out synthetic sets through the solve path of the server,
+    /// per method and corruption type, the camera scaling, the aniposelib and load
+    /// figures; a JSON report, Markdown headline and PNG charts.
+    Eval(EvalArgs),
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// The main held-out set (`training/scripts/make_bench_sets.py`).
+    #[arg(long, default_value = "training/.cache/bench/synthetic_v1.json")]
+    set: PathBuf,
+    /// Folder of the camera-scaling sets (`scaling_v1_views{N}.json`); none: skipped.
+    #[arg(long, default_value = "training/.cache/bench")]
+    scaling_dir: PathBuf,
+    /// Methods on the main set (dlt, ransac, exclusion, mle, upose3d).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "dlt,ransac,exclusion,mle,upose3d"
+    )]
+    methods: Vec<String>,
+    /// Methods on the scaling sets.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "dlt,ransac,exclusion,mle,upose3d"
+    )]
+    scaling_methods: Vec<String>,
+    /// Score only the first N samples of every set (a quick check).
+    #[arg(long)]
+    limit: Option<usize>,
+    /// The aniposelib side by side (`training/scripts/bench_aniposelib.py`), if present.
+    #[arg(long, default_value = "docs/benchmarks/aniposelib_comparison.json")]
+    aniposelib: PathBuf,
+    /// The load test (`cargo bench --bench http_load`), if present.
+    #[arg(long, default_value = "docs/benchmarks/load.json")]
+    load: PathBuf,
+    /// Output folder: eval.json, headline.md and the PNG charts.
+    #[arg(long, default_value = "docs/benchmarks")]
+    out: PathBuf,
+    /// TrueType font of the charts (else UPOSE3D_FONT, else DejaVu Sans).
+    #[arg(long)]
+    font: Option<PathBuf>,
+    /// Write the JSON and the headline only, no PNG charts.
+    #[arg(long)]
+    no_charts: bool,
+    #[arg(long, default_value = "models")]
+    models: PathBuf,
+    #[arg(long, env = "UPOSE3D_ORT_LIB")]
+    ort_lib: Option<PathBuf>,
+    /// Intra-op threads per ONNX Runtime session.
+    #[arg(long, default_value_t = 1)]
+    intra_threads: usize,
 }
 
 #[derive(Args)]
@@ -93,6 +148,7 @@ fn main() -> anyhow::Result<()> {
             runtime.block_on(upose3d::server::serve(config))?;
         }
         Command::Run(args) => runtime.block_on(run(args))?,
+        Command::Eval(args) => runtime.block_on(eval(args))?,
     }
     Ok(())
 }
@@ -129,44 +185,14 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         eprintln!("  {} ← {what}", camera.name());
     }
 
-    let library = locate_ort_library(args.ort_lib.as_deref())?;
-    let environment = init_ort(&library)?;
     let load_started = Instant::now();
-    let registry = ModelRegistry::load_dir(
-        &environment,
-        &args.models,
-        &RegistryOptions {
-            intra_threads: args.intra_threads,
-            pool_size: 1,
-        },
-    )?;
-    let compiler = Compiler::from_registry(&registry)?;
-    let blazepose = BlazePose::from_registry(&registry)?;
-    if blazepose.is_none() {
-        bail!(
+    let state = offline_state(&args.models, args.ort_lib.as_deref(), args.intra_threads)?;
+    let blazepose = state.blazepose().flatten().cloned().with_context(|| {
+        format!(
             "{} has no BlazePose detector and landmark model",
             args.models.display()
-        );
-    }
-    let data = tempfile_dir()?;
-    let state = AppState::new(
-        Limits {
-            max_body_bytes: 0,
-            max_concurrent: 1,
-            request_timeout: Duration::from_secs(3600),
-        },
-        RigStore::open(&data)?,
-    );
-    state.set_models(LoadedModels {
-        registry,
-        compiler,
-        blazepose,
-    });
-    let blazepose = state
-        .blazepose()
-        .flatten()
-        .cloned()
-        .context("the BlazePose models did not load")?;
+        )
+    })?;
     let mut timing_s = BTreeMap::new();
     timing_s.insert(
         "load_models".to_string(),
@@ -266,6 +292,151 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         args.out.join(format!("{name}.trc")).display()
     );
     Ok(())
+}
+
+/// The server's state with every model of `models` loaded, for an offline command.
+fn offline_state(
+    models: &std::path::Path,
+    ort_lib: Option<&std::path::Path>,
+    intra_threads: usize,
+) -> anyhow::Result<AppState> {
+    let library = locate_ort_library(ort_lib)?;
+    let environment = init_ort(&library)?;
+    let registry = ModelRegistry::load_dir(
+        &environment,
+        models,
+        &RegistryOptions {
+            intra_threads,
+            pool_size: 1,
+        },
+    )?;
+    let compiler = Compiler::from_registry(&registry)?;
+    let blazepose = BlazePose::from_registry(&registry)?;
+    let state = AppState::new(
+        Limits {
+            max_body_bytes: 0,
+            max_concurrent: 1,
+            request_timeout: Duration::from_secs(3600),
+        },
+        RigStore::open(&tempfile_dir()?)?,
+    );
+    state.set_models(LoadedModels {
+        registry,
+        compiler,
+        blazepose,
+    });
+    Ok(state)
+}
+
+fn eval_methods(names: &[String]) -> anyhow::Result<Vec<EvalMethod>> {
+    names
+        .iter()
+        .map(|n| {
+            EvalMethod::from_name(n.trim()).with_context(|| {
+                format!("unknown method `{n}` (dlt, ransac, exclusion, mle, upose3d)")
+            })
+        })
+        .collect()
+}
+
+async fn eval(args: EvalArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let methods = eval_methods(&args.methods)?;
+    let scaling_methods = eval_methods(&args.scaling_methods)?;
+    if !args.set.is_file() {
+        bail!(
+            "{} is missing: make the sets with `.venv/bin/python training/scripts/make_bench_sets.py`",
+            args.set.display()
+        );
+    }
+    if !args.no_charts {
+        plot::init_font(args.font.as_deref())?;
+    }
+    let load_average_start = report::load_average();
+    let state = offline_state(&args.models, args.ort_lib.as_deref(), args.intra_threads)?;
+    let config = EvalConfig {
+        main_set: args.set.clone(),
+        methods,
+        scaling_sets: report::scaling_files(&args.scaling_dir),
+        scaling_methods,
+        limit: args.limit,
+    };
+    eprintln!(
+        "main set {}, {} scaling sets, {} rayon threads",
+        config.main_set.display(),
+        config.scaling_sets.len(),
+        rayon::current_num_threads()
+    );
+    let mut progress = |set: &BenchSet, method: EvalMethod, p: &upose3d::eval::Predictions| {
+        let total: f64 = p.ms_per_frame.iter().sum();
+        eprintln!(
+            "  {} views, {} samples: {} in {:.2} s ({:.1} s elapsed)",
+            set.views(),
+            set.samples.len(),
+            method.name(),
+            total * p.window as f64 / 1e3,
+            started.elapsed().as_secs_f64()
+        );
+    };
+    let (main, scaling) = run_eval(&state, &config, &mut progress).await?;
+    let aniposelib = args
+        .aniposelib
+        .is_file()
+        .then(|| report::read_comparison(&args.aniposelib))
+        .transpose()?;
+    let load = args
+        .load
+        .is_file()
+        .then(|| report::read_json(&args.load))
+        .transpose()?;
+    let report = EvalReport {
+        command: std::iter::once("upose3d".to_string())
+            .chain(std::env::args().skip(1))
+            .collect::<Vec<_>>()
+            .join(" "),
+        git_head: git_head(),
+        unix_time: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs()),
+        rayon_threads: rayon::current_num_threads(),
+        load_average: [load_average_start, report::load_average()],
+        models: report::model_files(&args.models),
+        main,
+        scaling,
+        aniposelib,
+        load,
+    };
+    std::fs::create_dir_all(&args.out)?;
+    let json_path = args.out.join("eval.json");
+    std::fs::write(&json_path, serde_json::to_string_pretty(&report)? + "\n")?;
+    let headline_path = args.out.join("headline.md");
+    let headline = report.headline();
+    std::fs::write(&headline_path, &headline)?;
+    let charts = if args.no_charts {
+        Vec::new()
+    } else {
+        report.write_charts(&args.out)?
+    };
+    println!("{headline}");
+    eprintln!(
+        "wrote {}, {} and {} charts in {:.1} s",
+        json_path.display(),
+        headline_path.display(),
+        charts.len(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// The checkout's commit, when run inside one.
+fn git_head() -> Option<String> {
+    let out = std::process::Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .output()
+        .ok()?;
+    out.status
+        .success()
+        .then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
 }
 
 /// A scratch folder for the (unused) rig store of an offline run.

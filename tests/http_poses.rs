@@ -28,16 +28,7 @@ fn base64(bytes: &[u8]) -> String {
 }
 
 async fn register_rig(server: &Server) {
-    let toml = std::fs::read(repo_root().join("tests/fixtures/calib/s00_Calib_qualisys.toml"))
-        .expect("calibration fixture");
-    let response = reqwest::Client::new()
-        .put(server.url(&format!("/v1/rigs/{RIG}?format=pose2sim")))
-        .header("content-type", "application/toml")
-        .body(toml)
-        .send()
-        .await
-        .expect("PUT rig");
-    assert!(response.status().is_success(), "{}", response.status());
+    common::register_s00_rig(server, RIG).await;
 }
 
 fn json_view(camera: usize, bytes: &[u8]) -> Value {

@@ -50,7 +50,7 @@ pub struct Clip {
 
 impl Clip {
     /// The DLT / RANSAC view of the clip: weights `1 / sigma`.
-    fn weighted_observations(&self) -> Vec<Vec<ViewObservations>> {
+    pub fn weighted_observations(&self) -> Vec<Vec<ViewObservations>> {
         self.frames
             .iter()
             .map(|frame| {

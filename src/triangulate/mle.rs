@@ -106,6 +106,8 @@ pub struct MleEstimate {
     pub views_discounted: Vec<usize>,
     pub iterations: u64,
     pub converged: bool,
+    /// The objective (negative log-likelihood) at the returned point.
+    pub negative_log_likelihood: f64,
 }
 
 /// Objective value, gradient, solver curvature and information at a point.
@@ -380,8 +382,10 @@ pub fn solve_joint(
         point = init;
         at_optimum = Some(start);
     }
+    let negative_log_likelihood = at_optimum.as_ref().map_or(f64::INFINITY, |e| e.value);
     let covariance = at_optimum.and_then(|e| covariance_of(&e.information));
     Ok(MleEstimate {
+        negative_log_likelihood,
         estimate: estimate_of(cameras, observations, point),
         covariance,
         views_discounted: discounted_views(&problem, &point),
@@ -558,11 +562,39 @@ fn distinct_views(terms: &[MleObservation]) -> usize {
     views.len()
 }
 
+/// A restart closer than this fraction of the start's distance from the origin to
+/// the DLT start would find the same optimum, so it is skipped.
+const RESTART_MIN_DISTANCE_FRACTION: f64 = 1e-6;
+
+/// The RANSAC point of a joint's image observations (at least three views), the
+/// second start of the MLE.
+fn robust_start(
+    cameras: &[Camera],
+    observations: &[super::Observation],
+    frame: usize,
+    joint: usize,
+) -> Option<Vector3<f64>> {
+    if observations.len() < 3 {
+        return None;
+    }
+    let defaults = super::RansacParams::default();
+    let params = super::RansacParams {
+        seed: super::ransac::stream_seed(defaults.seed, frame, joint),
+        ..defaults
+    };
+    super::triangulate_ransac(cameras, observations, &params, &super::DltParams::default())
+        .ok()
+        .map(|e| e.point_in_world)
+}
+
 /// MLE of every joint of every frame, parallel over frames × joints: the image
 /// branch (request keypoints with `model`) and, when given, the compiler branch.
 /// Starts from the DLT of the image keypoints (weights `1 / sigma`), or of the
-/// compiler's keypoints where fewer than two views detected the joint. `None` where a
-/// joint has evidence from fewer than `min_views` views, or no estimate.
+/// compiler's keypoints where fewer than two views detected the joint. When that
+/// solution discounts a view as an outlier (a gross outlier can pull the DLT start
+/// into the wrong basin), it is solved again from the RANSAC point of the image
+/// keypoints and the more likely of the two is kept. `None` where a joint has
+/// evidence from fewer than `min_views` views, or no estimate.
 pub fn mle_clip(
     cameras: &[Camera],
     frames: &[Vec<ViewKeypoints>],
@@ -588,7 +620,26 @@ pub fn mle_clip(
             super::triangulate_dlt(cameras, observations, &super::DltParams::default()).ok()
         };
         let init = dlt(&image_init).or_else(|| dlt(&compiler_init))?;
-        solve_joint(cameras, &terms, init, params).ok()
+        let first = solve_joint(cameras, &terms, init, params).ok();
+        if first
+            .as_ref()
+            .is_some_and(|e| e.views_discounted.is_empty())
+        {
+            return first;
+        }
+        let restarted = robust_start(cameras, &image_init, t, joint)
+            .filter(|start| {
+                (start - init).norm() > RESTART_MIN_DISTANCE_FRACTION * start.norm().max(1.0)
+            })
+            .and_then(|start| solve_joint(cameras, &terms, start, params).ok());
+        match (first, restarted) {
+            (Some(a), Some(b)) => Some(if b.negative_log_likelihood < a.negative_log_likelihood {
+                b
+            } else {
+                a
+            }),
+            (a, b) => a.or(b),
+        }
     };
     let flat: Vec<Option<MleEstimate>> = (0..frames.len() * joints)
         .into_par_iter()

@@ -12,6 +12,7 @@
 //! each view's equations so that its residual is in pixels times the weight.
 
 mod dlt;
+mod exclusion;
 pub mod mle;
 mod pointcloud;
 mod ransac;
@@ -22,6 +23,7 @@ use rayon::prelude::*;
 use crate::camera::{Camera, CameraError};
 
 pub use dlt::{triangulate_dlt, DltParams, DEFAULT_MIN_SINGULAR_VALUE_RATIO};
+pub use exclusion::{triangulate_exclusion, ExclusionParams, DEFAULT_EXCLUSION_THRESHOLD_PX};
 pub use pointcloud::{
     build_point_clouds, PointClouds, FEATURE_COUNT, MAX_POINT_CLOUD_VALUES, MIN_BOX_SCALE_PX,
     POINT_FEATURES,
@@ -212,6 +214,8 @@ pub enum Method {
     Dlt,
     /// Robust: best camera pair by inlier count, then weighted DLT on the inliers.
     Ransac(RansacParams),
+    /// Pose2Sim's combinatorial view exclusion (a benchmark baseline, not served).
+    Exclusion(ExclusionParams),
 }
 
 /// Settings shared by the methods.
@@ -290,6 +294,13 @@ pub fn triangulate_clip_detailed(
                         ..*ransac
                     };
                     triangulate_ransac(cameras, &observations, &seeded, &params.dlt)
+                }
+                Method::Exclusion(exclusion) => {
+                    let exclusion = ExclusionParams {
+                        min_views: exclusion.min_views.max(min_views),
+                        ..*exclusion
+                    };
+                    triangulate_exclusion(cameras, &observations, &exclusion, &params.dlt)
                 }
             }
         })
@@ -482,5 +493,16 @@ mod tests {
 
     pub(crate) fn test_rig(count: usize) -> Vec<Camera> {
         rig(count)
+    }
+
+    /// Every camera's exact, unit-weight observation of `point`.
+    pub(crate) fn exact_observations(cameras: &[Camera], point: &Vector3<f64>) -> Vec<Observation> {
+        cameras
+            .iter()
+            .enumerate()
+            .map(|(v, c)| {
+                Observation::from_raw_pixel(c, v, c.project(point).unwrap(), 1.0).unwrap()
+            })
+            .collect()
     }
 }

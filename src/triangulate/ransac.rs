@@ -222,15 +222,7 @@ mod tests {
     use crate::triangulate::tests::test_rig;
     use nalgebra::Vector2;
 
-    fn observations(cameras: &[Camera], point: &Vector3<f64>) -> Vec<Observation> {
-        cameras
-            .iter()
-            .enumerate()
-            .map(|(v, c)| {
-                Observation::from_raw_pixel(c, v, c.project(point).unwrap(), 1.0).unwrap()
-            })
-            .collect()
-    }
+    use crate::triangulate::tests::exact_observations as observations;
 
     #[test]
     fn removes_a_planted_outlier_view() {

@@ -265,3 +265,52 @@ pub fn views_of(cameras: &[Value], points: &[[f64; 3]]) -> Vec<Value> {
         })
         .collect()
 }
+
+/// The 17 COCO joints in their canonical names.
+pub const COCO_17: [&str; 17] = [
+    "nose",
+    "left_eye",
+    "right_eye",
+    "left_ear",
+    "right_ear",
+    "left_shoulder",
+    "right_shoulder",
+    "left_elbow",
+    "right_elbow",
+    "left_wrist",
+    "right_wrist",
+    "left_hip",
+    "right_hip",
+    "left_knee",
+    "right_knee",
+    "left_ankle",
+    "right_ankle",
+];
+
+/// A 17-joint point set (mm) within a ring camera's view; `variant` turns it.
+pub fn coco_pose(variant: usize) -> Vec<[f64; 3]> {
+    (0..COCO_17.len())
+        .map(|j| {
+            let a = j as f64 * 0.7 + variant as f64;
+            [300.0 * a.cos(), 900.0 - 100.0 * j as f64, 250.0 * a.sin()]
+        })
+        .collect()
+}
+
+/// Registers the Pose2Sim S00 calibration fixture as rig `id`.
+pub async fn register_s00_rig(server: &Server, id: &str) {
+    let toml = std::fs::read(repo_root().join("tests/fixtures/calib/s00_Calib_qualisys.toml"))
+        .expect("calibration fixture");
+    let response = reqwest::Client::new()
+        .put(server.url(&format!("/v1/rigs/{id}?format=pose2sim")))
+        .header("content-type", "application/toml")
+        .body(toml)
+        .send()
+        .await
+        .expect("PUT rig");
+    assert!(
+        response.status().is_success(),
+        "PUT rig: {}",
+        response.status()
+    );
+}
