@@ -23,6 +23,10 @@ pub struct ServeConfig {
     /// Directory of ONNX models (every `*.onnx` is loaded).
     #[arg(long, env = "UPOSE3D_MODELS", default_value = "models")]
     pub models: PathBuf,
+    /// More model folders served beside `--models` (e.g. a demonstration estimator
+    /// kept out of the default set); comma-separated or repeated.
+    #[arg(long, env = "UPOSE3D_EXTRA_MODELS", value_delimiter = ',')]
+    pub extra_models: Vec<PathBuf>,
     /// Directory where registered rigs are stored.
     #[arg(long, env = "UPOSE3D_DATA_DIR", default_value = "data")]
     pub data_dir: PathBuf,

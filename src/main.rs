@@ -16,7 +16,7 @@ use upose3d::calib::{self, CalibFormat};
 use upose3d::camera::cameras_from_specs;
 use upose3d::compiler::Compiler;
 use upose3d::config::ServeConfig;
-use upose3d::estimator::{BlazePose, MirrorCheck};
+use upose3d::estimator::{BlazePose, MirrorCheck, RleEstimator};
 use upose3d::eval::{plot, report, run_eval, BenchSet, EvalConfig, EvalMethod, EvalReport};
 use upose3d::models::{ModelRegistry, RegistryOptions};
 use upose3d::rigs::RigStore;
@@ -312,6 +312,7 @@ fn offline_state(
     )?;
     let compiler = Compiler::from_registry(&registry)?;
     let blazepose = BlazePose::from_registry(&registry)?;
+    let rle = RleEstimator::all_from_registry(&registry)?;
     let state = AppState::new(
         Limits {
             max_body_bytes: 0,
@@ -324,6 +325,7 @@ fn offline_state(
         registry,
         compiler,
         blazepose,
+        rle,
     });
     Ok(state)
 }

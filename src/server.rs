@@ -14,7 +14,7 @@ use crate::api::auth::{ApiKeys, AuthError};
 use crate::api::{self, AppState, Limits, LoadedModels};
 use crate::compiler::{Compiler, CompilerError};
 use crate::config::ServeConfig;
-use crate::estimator::{BlazePose, EstimatorError};
+use crate::estimator::{BlazePose, EstimatorError, RleEstimator};
 use crate::models::{ModelError, ModelRegistry, RegistryOptions};
 use crate::rigs::{RigError, RigStore};
 use crate::runtime::{init_ort, locate_ort_library, RuntimeError};
@@ -48,10 +48,10 @@ pub async fn serve(config: ServeConfig) -> Result<(), ServerError> {
     let library = locate_ort_library(config.ort_lib.as_deref())?;
     let environment = init_ort(&library)?;
     tracing::info!(path = %library.path.display(), from = library.source_name, "ONNX Runtime loaded");
-    if !config.models.is_dir() {
-        return Err(ServerError::NoModelDir {
-            path: config.models.clone(),
-        });
+    for dir in std::iter::once(&config.models).chain(&config.extra_models) {
+        if !dir.is_dir() {
+            return Err(ServerError::NoModelDir { path: dir.clone() });
+        }
     }
 
     let limits = Limits {
@@ -115,20 +115,24 @@ fn spawn_model_loader(
     config: &ServeConfig,
     fatal: oneshot::Sender<ServerError>,
 ) {
-    let dir = config.models.clone();
+    let dirs: Vec<std::path::PathBuf> = std::iter::once(config.models.clone())
+        .chain(config.extra_models.iter().cloned())
+        .collect();
     let options = RegistryOptions {
         intra_threads: config.intra_threads,
         pool_size: config.pool_size,
     };
     tokio::spawn(async move {
         let loaded = tokio::task::spawn_blocking(move || {
-            let registry = ModelRegistry::load_dir(&environment, &dir, &options)?;
+            let registry = ModelRegistry::load_dirs(&environment, &dirs, &options)?;
             let compiler = Compiler::from_registry(&registry)?;
             let blazepose = BlazePose::from_registry(&registry)?;
+            let rle = RleEstimator::all_from_registry(&registry)?;
             Ok::<_, ServerError>(LoadedModels {
                 registry,
                 compiler,
                 blazepose,
+                rle,
             })
         })
         .await;
@@ -148,6 +152,9 @@ fn spawn_model_loader(
                         sigma_calibrated = bp.sigma_calibrated,
                         "BlazePose 2D estimator ready"
                     );
+                }
+                for rle in &models.rle {
+                    tracing::info!(estimator = %rle.model.name, joints = rle.joints.len(), "rle 2D estimator ready (options.estimator)");
                 }
                 state.set_models(models);
             }

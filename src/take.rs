@@ -435,6 +435,7 @@ pub fn take_clip(
         joints: joints.to_vec(),
         frames,
         solver,
+        image_density: None,
     })
 }
 

@@ -30,7 +30,7 @@ use tower_http::request_id::{
 use tower_http::trace::TraceLayer;
 
 use crate::compiler::Compiler;
-use crate::estimator::BlazePose;
+use crate::estimator::{BlazePose, RleEstimator};
 use crate::models::ModelRegistry;
 use crate::rigs::RigStore;
 use crate::telemetry::Telemetry;
@@ -57,6 +57,7 @@ pub struct AppState {
     registry: OnceLock<Arc<ModelRegistry>>,
     compiler: OnceLock<Option<Arc<Compiler>>>,
     blazepose: OnceLock<Option<Arc<BlazePose>>>,
+    rle: OnceLock<Vec<Arc<RleEstimator>>>,
     auth: Option<Auth>,
 }
 
@@ -73,6 +74,8 @@ pub struct LoadedModels {
     pub registry: ModelRegistry,
     pub compiler: Option<Compiler>,
     pub blazepose: Option<BlazePose>,
+    /// Every `rle` 2D estimator, chosen per request by `options.estimator`.
+    pub rle: Vec<RleEstimator>,
 }
 
 impl AppState {
@@ -86,6 +89,7 @@ impl AppState {
             registry: OnceLock::new(),
             compiler: OnceLock::new(),
             blazepose: OnceLock::new(),
+            rle: OnceLock::new(),
             auth: None,
         }
     }
@@ -108,6 +112,7 @@ impl AppState {
     pub fn set_models(&self, models: LoadedModels) {
         let _ = self.compiler.set(models.compiler.map(Arc::new));
         let _ = self.blazepose.set(models.blazepose.map(Arc::new));
+        let _ = self.rle.set(models.rle.into_iter().map(Arc::new).collect());
         let _ = self.registry.set(Arc::new(models.registry));
     }
 
@@ -116,6 +121,11 @@ impl AppState {
         self.registry
             .get()
             .map(|_| self.blazepose.get().and_then(Option::as_ref))
+    }
+
+    /// The `rle` 2D estimators (none while loading).
+    pub fn rle_estimators(&self) -> &[Arc<RleEstimator>] {
+        self.rle.get().map_or(&[], Vec::as_slice)
     }
 
     /// The pose compiler: `None` while loading, `Some(None)` when no compiler is loaded.

@@ -27,8 +27,10 @@ use super::triangulate::{
 use super::types::{FrameOutput, PosesOptions, PosesRequest, PosesResponse, Solver, View2dOutput};
 use super::AppState;
 use crate::camera::{cameras_from_specs, Camera, CameraSpec};
+use crate::density::ResidualModel;
 use crate::estimator::{
-    BlazePose, CropRequest, Keypoint2d, MirrorCheck, RoiSource, Tracker, ViewPose,
+    BlazePose, CropRequest, Keypoint2d, MirrorCheck, PersonPose, RleEstimator, RoiSource, Tracker,
+    ViewPose,
 };
 use crate::triangulate::mle::{Solver3d, ViewKeypoints, DEFAULT_SIGMA_PX};
 use crate::triangulate::MIN_VIEWS;
@@ -479,44 +481,174 @@ struct Stage2dTimes {
     estimate: Duration,
 }
 
+/// The 2D stack a request runs: BlazePose alone, or an `rle` estimator (the paper's
+/// HRNet/CPN + RLE family) on the person box of each view: the view's `bbox`, else
+/// the box of the BlazePose pose (with tracking), as the toolkit's boxes are made.
+pub enum Stack2d {
+    BlazePose(Arc<BlazePose>),
+    Rle {
+        estimator: Arc<RleEstimator>,
+        boxes: Option<Arc<BlazePose>>,
+    },
+}
+
+/// The person box of an `rle` view is the box of the BlazePose keypoints that the
+/// estimator also has, grown about its centre by this factor (the toolkit's
+/// pseudo-label boxes, `make_pseudolabel_coco.py` `BOX_GROWTH`).
+pub const PERSON_BOX_GROWTH: f64 = 1.15;
+
+impl Stack2d {
+    /// The joints of the keypoints the stack returns.
+    pub fn joints(&self) -> &[String] {
+        match self {
+            Stack2d::BlazePose(bp) => &bp.joints,
+            Stack2d::Rle { estimator, .. } => &estimator.joints,
+        }
+    }
+
+    /// The image branch's density: the `rle` estimator's own flow density (RLE),
+    /// else the solver's default.
+    pub fn image_density(&self) -> Option<ResidualModel> {
+        match self {
+            Stack2d::BlazePose(_) => None,
+            Stack2d::Rle { estimator, .. } => Some(estimator.density.clone()),
+        }
+    }
+
+    fn blazepose(&self) -> Option<&Arc<BlazePose>> {
+        match self {
+            Stack2d::BlazePose(bp) => Some(bp),
+            Stack2d::Rle { boxes, .. } => boxes.as_ref(),
+        }
+    }
+}
+
+/// The box `[x, y, w, h]` of the keypoints of `pose` named in `joints`, grown by
+/// [`PERSON_BOX_GROWTH`]; `None` without two finite keypoints.
+fn person_box(pose: &PersonPose, pose_joints: &[String], joints: &[String]) -> Option<[f64; 4]> {
+    let points: Vec<Vector2<f64>> = pose_joints
+        .iter()
+        .zip(&pose.keypoints)
+        .filter(|(name, kp)| joints.contains(name) && kp.xy.iter().all(|v| v.is_finite()))
+        .map(|(_, kp)| kp.xy)
+        .collect();
+    let first = *points.first()?;
+    let (lo, hi) = points[1..]
+        .iter()
+        .fold((first, first), |(lo, hi), p| (lo.inf(p), hi.sup(p)));
+    let size = (hi - lo) * PERSON_BOX_GROWTH;
+    (points.len() >= MIN_VIEWS && size.x > 0.0 && size.y > 0.0).then(|| {
+        let centre = (lo + hi) / 2.0;
+        [
+            centre.x - size.x / 2.0,
+            centre.y - size.y / 2.0,
+            size.x,
+            size.y,
+        ]
+    })
+}
+
+/// The BlazePose poses of one frame's present views (tracking for the others).
+async fn blazepose_frame(
+    blazepose: &BlazePose,
+    frame: &[Option<ViewImage>],
+    tracked: &[CropRequest],
+    present: &[usize],
+) -> Result<Vec<ViewPose>, ApiError> {
+    let batch: Vec<Arc<RgbImage>> = present
+        .iter()
+        .filter_map(|&c| frame[c].as_ref().map(|v| Arc::clone(&v.image)))
+        .collect();
+    let crops: Vec<CropRequest> = present
+        .iter()
+        .map(|&c| match frame[c].as_ref().and_then(|v| v.bbox) {
+            Some(bbox) => CropRequest::Box(bbox),
+            None => tracked[c],
+        })
+        .collect();
+    blazepose
+        .estimate(&batch, &crops)
+        .await
+        .map_err(|e| ApiError::internal(format!("2D estimator: {e}")))
+}
+
+/// Replaces each view's keypoints by the `rle` estimator's on its person box (the
+/// view's `bbox`, else the BlazePose pose's); a view without a box has no person.
+async fn rle_frame(
+    estimator: &RleEstimator,
+    box_joints: &[String],
+    frame: &[Option<ViewImage>],
+    poses: &mut [Option<ViewPose>],
+) -> Result<(), ApiError> {
+    let mut jobs = Vec::new();
+    let mut cameras = Vec::new();
+    for (c, view) in frame.iter().enumerate() {
+        let Some(view) = view else { continue };
+        let from_pose = poses[c]
+            .as_ref()
+            .and_then(ViewPose::person)
+            .and_then(|p| person_box(p, box_joints, &estimator.joints));
+        match view.bbox.or(from_pose) {
+            Some(bbox) => {
+                jobs.push((Arc::clone(&view.image), bbox));
+                cameras.push((c, bbox));
+            }
+            None => {
+                poses[c] = Some(ViewPose::NoPerson {
+                    reason: "no person box (no bbox given, no BlazePose pose)",
+                    pose_score: None,
+                })
+            }
+        }
+    }
+    let keypoints = estimator
+        .estimate(&jobs)
+        .await
+        .map_err(|e| ApiError::internal(format!("2D estimator {}: {e}", estimator.model.name)))?;
+    for ((c, bbox), keypoints) in cameras.into_iter().zip(keypoints) {
+        let given = frame[c].as_ref().and_then(|v| v.bbox).is_some();
+        poses[c] = Some(match poses[c].take() {
+            Some(ViewPose::Person(mut person)) if !given => {
+                person.keypoints = keypoints;
+                person.person_box = Some(bbox);
+                ViewPose::Person(person)
+            }
+            _ => ViewPose::Person(Box::new(PersonPose::from_box(bbox, keypoints))),
+        });
+    }
+    Ok(())
+}
+
 /// The 2D pose of every view of every frame (camera order), frame by frame so
 /// each camera's crop can follow the previous frame's landmarks. Images are
 /// decoded one frame at a time, so memory holds one frame of pixels.
 async fn estimate_2d(
-    blazepose: &BlazePose,
+    stack: &Stack2d,
     plan: &PosePlan,
     warnings: &mut Vec<String>,
 ) -> Result<(Vec<Vec<Option<ViewPose>>>, Stage2dTimes), ApiError> {
     let cameras = plan.cameras.len();
     let mut times = Stage2dTimes::default();
     let mut tracker = Tracker::new(cameras);
-    let mirror = MirrorCheck::new(&plan.cameras, &blazepose.joints);
+    let mirror = MirrorCheck::new(&plan.cameras, stack.joints());
     let mut out = Vec::with_capacity(plan.frames.len());
     for f in 0..plan.frames.len() {
         let started = Instant::now();
         let frame = decode_frame(plan, f, warnings).await?;
         times.decode += started.elapsed();
         let started = Instant::now();
-        let tracked = tracker.crops();
         let present: Vec<usize> = (0..cameras).filter(|&c| frame[c].is_some()).collect();
-        let batch: Vec<Arc<RgbImage>> = present
-            .iter()
-            .filter_map(|&c| frame[c].as_ref().map(|v| Arc::clone(&v.image)))
-            .collect();
-        let crops: Vec<CropRequest> = present
-            .iter()
-            .map(|&c| match frame[c].as_ref().and_then(|v| v.bbox) {
-                Some(bbox) => CropRequest::Box(bbox),
-                None => tracked[c],
-            })
-            .collect();
-        let poses = blazepose
-            .estimate(&batch, &crops)
-            .await
-            .map_err(|e| ApiError::internal(format!("2D estimator: {e}")))?;
         let mut by_camera: Vec<Option<ViewPose>> = vec![None; cameras];
-        for (&c, pose) in present.iter().zip(poses) {
-            by_camera[c] = Some(pose);
+        if let Some(blazepose) = stack.blazepose() {
+            let poses = blazepose_frame(blazepose, &frame, &tracker.crops(), &present).await?;
+            for (&c, pose) in present.iter().zip(poses) {
+                by_camera[c] = Some(pose);
+            }
+            tracker.update(by_camera.iter().map(Option::as_ref));
+        }
+        if let Stack2d::Rle { estimator, boxes } = stack {
+            let box_joints = boxes.as_ref().map_or(&[][..], |bp| bp.joints.as_slice());
+            rle_frame(estimator, box_joints, &frame, &mut by_camera).await?;
         }
         for c in relabel_mirrored(&mirror, &mut by_camera) {
             warnings.push(format!(
@@ -524,7 +656,6 @@ async fn estimate_2d(
                 plan.cameras[c].name()
             ));
         }
-        tracker.update(by_camera.iter().map(Option::as_ref));
         out.push(by_camera);
         times.estimate += started.elapsed();
     }
@@ -604,28 +735,46 @@ fn threshold(value: Option<f64>, default: f64, field: &str) -> Result<f64, ApiEr
     }
 }
 
-/// The BlazePose stack the request asks for (the only 2D family `/v1/poses` serves today).
-fn blazepose_for(state: &AppState, options: &PosesOptions) -> Result<Arc<BlazePose>, ApiError> {
+/// The 2D stack the request asks for: `options.estimator` names the BlazePose
+/// landmark model (the default) or a loaded `rle` estimator.
+fn stack_for(state: &AppState, options: &PosesOptions) -> Result<Stack2d, ApiError> {
     let blazepose = match state.blazepose() {
         None => return Err(ApiError::not_ready("models are still loading")),
-        Some(None) => return Err(ApiError::invalid(
-            "options.estimator",
-            "no 2D estimator is loaded (models/ needs the BlazePose detector and landmark model)",
-        )),
-        Some(Some(bp)) => Arc::clone(bp),
+        Some(bp) => bp.cloned(),
     };
-    if let Some(name) = &options.estimator {
-        if *name != blazepose.landmark.name {
-            return Err(ApiError::invalid(
-                "options.estimator",
-                format!(
-                    "no 2D estimator `{name}` is served; available: `{}`",
-                    blazepose.landmark.name
-                ),
-            ));
+    let rle = state.rle_estimators();
+    let available = || {
+        blazepose
+            .iter()
+            .map(|bp| bp.landmark.name.as_str())
+            .chain(rle.iter().map(|r| r.model.name.as_str()))
+            .map(|n| format!("`{n}`"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    match (&options.estimator, &blazepose) {
+        (None, Some(bp)) => Ok(Stack2d::BlazePose(Arc::clone(bp))),
+        (Some(name), Some(bp)) if *name == bp.landmark.name => {
+            Ok(Stack2d::BlazePose(Arc::clone(bp)))
         }
+        (Some(name), _) => match rle.iter().find(|r| r.model.name == *name) {
+            Some(estimator) => Ok(Stack2d::Rle {
+                estimator: Arc::clone(estimator),
+                boxes: blazepose,
+            }),
+            None => Err(ApiError::invalid(
+                "options.estimator",
+                format!("no 2D estimator `{name}` is served; available: {}", available()),
+            )),
+        },
+        (None, None) => Err(ApiError::invalid(
+            "options.estimator",
+            match rle.is_empty() {
+                true => "no 2D estimator is loaded (models/ needs the BlazePose detector and landmark model)".to_string(),
+                false => format!("name a 2D estimator; available: {}", available()),
+            },
+        )),
     }
-    Ok(blazepose)
 }
 
 fn check_window(state: &AppState, options: &PosesOptions) -> Result<(), ApiError> {
@@ -666,14 +815,14 @@ pub async fn estimate_poses(
         }
     }
     check_window(state, &options)?;
-    let blazepose = blazepose_for(state, &options)?;
-    let mut plan = plan(input, &blazepose.joints)?;
+    let stack = stack_for(state, &options)?;
+    let mut plan = plan(input, stack.joints())?;
     let mut warnings = Vec::new();
     let mut timing_ms = BTreeMap::new();
 
     check_images(&mut plan, &mut warnings)?;
     plan.keep_cameras_with_images();
-    let (poses, times) = estimate_2d(&blazepose, &plan, &mut warnings).await?;
+    let (poses, times) = estimate_2d(&stack, &plan, &mut warnings).await?;
     record(state, &mut timing_ms, "decode", times.decode);
     record(state, &mut timing_ms, "estimator2d", times.estimate);
 
@@ -693,6 +842,7 @@ pub async fn estimate_poses(
                 Solver::Newton => Solver3d::Newton,
                 Solver::Lbfgs => Solver3d::Lbfgs,
             },
+            image_density: stack.image_density(),
         };
         let (
             _,
@@ -828,7 +978,9 @@ fn views_2d(
                         compiler_sigma: compiler_points
                             .as_ref()
                             .map(|v| v.iter().map(|p| p.map(|p| p.1)).collect()),
-                        bbox: pose.person().map(|p| roi_bounds(&p.roi)),
+                        bbox: pose
+                            .person()
+                            .map(|p| p.person_box.unwrap_or_else(|| roi_bounds(&p.roi))),
                         score: match pose {
                             ViewPose::Person(p) => Some(p.pose_score),
                             ViewPose::NoPerson { pose_score, .. } => *pose_score,

@@ -46,6 +46,9 @@ pub struct Clip {
     pub frames: Vec<Vec<ViewKeypoints>>,
     /// The 3D refinement of `mle` and `upose3d`.
     pub solver: Solver3d,
+    /// The image branch's density when the 2D estimator brings its own (an `rle`
+    /// model's flow); `None`: the method's default.
+    pub image_density: Option<ResidualModel>,
 }
 
 impl Clip {
@@ -243,6 +246,7 @@ fn run_solver(
                 solver: clip.solver,
                 ..MleParams::for_units(&clip.units)
             };
+            let model = clip.image_density.as_ref().unwrap_or(model);
             let estimates = mle_clip(&clip.cameras, &clip.frames, model, None, min_views, &params);
             Ok(estimates
                 .iter()
@@ -254,9 +258,12 @@ fn run_solver(
                 solver: clip.solver,
                 ..MleParams::for_units(&clip.units)
             };
-            let image = ResidualModel::StudentT {
-                dof: DEFAULT_STUDENT_DOF,
-            };
+            let image = clip
+                .image_density
+                .clone()
+                .unwrap_or(ResidualModel::StudentT {
+                    dof: DEFAULT_STUDENT_DOF,
+                });
             let limit = max_sigma_3d.unwrap_or(DEFAULT_MAX_SIGMA_3D_MM / mm_per_unit(&clip.units));
             let estimates = mle_clip(
                 &clip.cameras,
@@ -445,6 +452,7 @@ pub fn validate(specs: Vec<CameraSpec>, request: &TriangulateRequest) -> Result<
         joints: request.joints.clone(),
         frames,
         solver,
+        image_density: None,
     })
 }
 

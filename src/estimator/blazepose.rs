@@ -70,6 +70,26 @@ pub struct PersonPose {
     pub landmarks: Vec<Landmark>,
     /// The ROI the next frame of this view should use (tracking).
     pub next_roi: Option<Roi>,
+    /// The axis-aligned person box `[x, y, w, h]` a box-cropped model (`rle`) ran on.
+    pub person_box: Option<[f64; 4]>,
+}
+
+impl PersonPose {
+    /// The pose of a model that ran on a caller's box alone (the `rle` family): no
+    /// detector, no landmark rows, no tracking; its pose score is 1, as the RLE head
+    /// has no presence score of its own.
+    pub fn from_box(bbox: [f64; 4], keypoints: Vec<Keypoint2d>) -> Self {
+        PersonPose {
+            roi: Roi::from_box(bbox, 1.0),
+            source: RoiSource::Box,
+            detection_score: None,
+            pose_score: 1.0,
+            keypoints,
+            landmarks: Vec::new(),
+            next_roi: None,
+            person_box: Some(bbox),
+        }
+    }
 }
 
 /// What one view gave.
@@ -403,6 +423,7 @@ impl BlazePose {
             .collect();
         PersonPose {
             next_roi: landmarks::tracking_roi(&decoded),
+            person_box: None,
             roi,
             source,
             detection_score,

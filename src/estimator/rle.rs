@@ -60,21 +60,32 @@ pub fn box_crop(bbox: [f64; 4], input_size: [usize; 2]) -> Affine {
     }
 }
 
+/// Whether a model is a 2D estimator of the `rle` family.
+fn is_rle(model: &LoadedModel) -> bool {
+    model.metadata.kind == ModelKind::Estimator2d
+        && matches!(&model.metadata.details, KindDetails::Estimator2d { family, .. } if family == FAMILY)
+}
+
 impl RleEstimator {
     /// The registry's first `rle` estimator, or the one named `name`.
     pub fn from_registry(
         registry: &ModelRegistry,
         name: Option<&str>,
     ) -> Result<Option<Self>, EstimatorError> {
-        let is_rle = |m: &LoadedModel| {
-            m.metadata.kind == ModelKind::Estimator2d
-                && matches!(&m.metadata.details, KindDetails::Estimator2d { family, .. } if family == FAMILY)
-        };
         let found = match name {
             Some(name) => registry.get(name).filter(|m| is_rle(m)),
             None => registry.models().find(|m| is_rle(m)),
         };
         found.map(|m| Self::new(Arc::clone(m))).transpose()
+    }
+
+    /// Every `rle` estimator of the registry, in name order.
+    pub fn all_from_registry(registry: &ModelRegistry) -> Result<Vec<Self>, EstimatorError> {
+        registry
+            .models()
+            .filter(|m| is_rle(m))
+            .map(|m| Self::new(Arc::clone(m)))
+            .collect()
     }
 
     pub fn new(model: Arc<LoadedModel>) -> Result<Self, EstimatorError> {

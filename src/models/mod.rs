@@ -38,4 +38,10 @@ pub enum ModelError {
     WarmUp { model: String, message: String },
     #[error("model {model}: the session pool is closed")]
     PoolClosed { model: String },
+    #[error("model {model} is in both {first} and {second}")]
+    Duplicate {
+        model: String,
+        first: PathBuf,
+        second: PathBuf,
+    },
 }

@@ -84,6 +84,31 @@ impl ModelRegistry {
         Ok(Self { models })
     }
 
+    /// Every model of several folders (the default set and extra ones); a model name
+    /// in two folders is an error.
+    pub fn load_dirs(
+        env: &Environment,
+        dirs: &[PathBuf],
+        options: &RegistryOptions,
+    ) -> Result<Self, ModelError> {
+        let mut models: BTreeMap<String, Arc<LoadedModel>> = BTreeMap::new();
+        let mut origin: BTreeMap<String, PathBuf> = BTreeMap::new();
+        for dir in dirs {
+            for (name, model) in Self::load_dir(env, dir, options)?.models {
+                if let Some(first) = origin.get(&name) {
+                    return Err(ModelError::Duplicate {
+                        model: name,
+                        first: first.clone(),
+                        second: dir.clone(),
+                    });
+                }
+                origin.insert(name.clone(), dir.clone());
+                models.insert(name, model);
+            }
+        }
+        Ok(Self { models })
+    }
+
     pub fn models(&self) -> impl Iterator<Item = &Arc<LoadedModel>> {
         self.models.values()
     }

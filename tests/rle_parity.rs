@@ -1,0 +1,185 @@
+//! PyTorch ↔ ONNX Runtime ↔ Rust parity of the paper's 2D estimator family (HRNet +
+//! RLE head, `training/upose3d_train/estimator2d.py`): the contract fixture
+//! `tests/fixtures/rle/` (random weights, exported by
+//! `training/scripts/export_rle_golden.py`) loaded like any `models/` estimator; the
+//! crop affine, the crop pixels, the decoded keypoints and sigma in image pixels, the
+//! flow's log-density and the RLE negative log-likelihood the MLE uses, against the
+//! golden values of PyTorch and ONNX Runtime.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use nalgebra::Vector2;
+use serde_json::Value;
+use upose3d::density::{KeypointDensity, RealNvp, LAPLACE_SMOOTHING};
+use upose3d::estimator::image::{warp, Border};
+use upose3d::estimator::rle::box_crop;
+use upose3d::estimator::RleEstimator;
+use upose3d::models::{ModelRegistry, RegistryOptions};
+use upose3d::runtime::{init_ort, locate_ort_library};
+
+/// The MLE reads the flow from a table (`density::table`); its −log P may differ
+/// from the flow evaluated exactly by this much.
+const TABULATED_NLL_TOLERANCE: f64 = 2e-3;
+
+fn dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/rle")
+}
+
+fn golden() -> Value {
+    let text = std::fs::read_to_string(dir().join("golden.json")).expect("golden.json");
+    serde_json::from_str(&text).expect("golden JSON")
+}
+
+fn pairs(v: &Value) -> Vec<[f64; 2]> {
+    v.as_array()
+        .expect("list of pairs")
+        .iter()
+        .map(|p| [p[0].as_f64().unwrap(), p[1].as_f64().unwrap()])
+        .collect()
+}
+
+fn max_difference(a: &[[f64; 2]], b: &[[f64; 2]]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .flat_map(|(p, q)| [(p[0] - q[0]).abs(), (p[1] - q[1]).abs()])
+        .fold(0.0, f64::max)
+}
+
+fn f64_of(v: &Value) -> f64 {
+    v.as_f64().expect("number")
+}
+
+#[tokio::test]
+async fn the_rust_rle_path_matches_pytorch_and_onnx_runtime() {
+    let golden = golden();
+    let tolerance = f64_of(&golden["tolerance_px"]);
+    let library = locate_ort_library(None).expect("scripts/setup-ort.sh has run");
+    let environment = init_ort(&library).expect("ONNX Runtime");
+    let options = RegistryOptions {
+        intra_threads: 1,
+        pool_size: 1,
+    };
+    let registry = ModelRegistry::load_dir(&environment, &dir(), &options).expect("fixture dir");
+    let estimator = RleEstimator::from_registry(&registry, None)
+        .expect("rle estimator")
+        .expect("the fixture is an rle estimator");
+    let names: Vec<String> = serde_json::from_value(golden["joint_names"].clone()).unwrap();
+    assert_eq!(estimator.joints, names);
+    let [height, width] = [64usize, 48usize];
+    assert_eq!(golden["input_size"], serde_json::json!([height, width]));
+
+    for case in golden["cases"].as_array().unwrap() {
+        let name = case["name"].as_str().unwrap();
+        let image = image::open(dir().join(case["image"].as_str().unwrap()))
+            .expect("fixture image")
+            .to_rgb8();
+        assert_eq!(
+            serde_json::json!([image.width(), image.height()]),
+            case["image_size"]
+        );
+        let bbox: [f64; 4] = serde_json::from_value(case["bbox"].clone()).unwrap();
+
+        // 1. The crop affine and the crop pixels, exactly.
+        let affine = box_crop(bbox, [height, width]);
+        let linear = &case["image_from_crop"]["linear"];
+        let offset = &case["image_from_crop"]["offset"];
+        for r in 0..2 {
+            for c in 0..2 {
+                assert!(
+                    (affine.linear[(r, c)] - f64_of(&linear[r][c])).abs() < 1e-9,
+                    "{name}"
+                );
+            }
+            assert!(
+                (affine.offset[r] - f64_of(&offset[r])).abs() < 1e-9,
+                "{name}"
+            );
+        }
+        let crop = warp(&image, &affine, width, height, Border::Zero);
+        let expected: Vec<u8> = serde_json::from_value(case["crop_u8"].clone()).unwrap();
+        let differing = crop.iter().zip(&expected).filter(|(a, b)| a != b).count();
+        assert_eq!(differing, 0, "{name}: {differing} crop bytes differ");
+
+        // 2. Keypoints and sigma in image pixels vs ONNX Runtime and PyTorch.
+        let poses = estimator
+            .estimate(&[(Arc::new(image), bbox)])
+            .await
+            .expect("inference");
+        let mu: Vec<[f64; 2]> = poses[0].iter().map(|k| [k.xy.x, k.xy.y]).collect();
+        let sigma: Vec<[f64; 2]> = poses[0].iter().map(|k| [k.sigma.x, k.sigma.y]).collect();
+        for (reference, key_mu, key_sigma) in
+            [("ort", "mu_ort", "sigma_ort"), ("torch", "mu", "sigma")]
+        {
+            let d_mu = max_difference(&mu, &pairs(&case[key_mu]));
+            let d_sigma = max_difference(&sigma, &pairs(&case[key_sigma]));
+            assert!(
+                d_mu < tolerance,
+                "{name} vs {reference}: mu off by {d_mu} px"
+            );
+            assert!(
+                d_sigma < tolerance,
+                "{name} vs {reference}: sigma off by {d_sigma} px"
+            );
+        }
+    }
+}
+
+#[test]
+fn the_flow_and_the_rle_likelihood_match_the_toolkit() {
+    let golden = golden();
+    let flow =
+        RealNvp::from_file(&dir().join(golden["flow_file"].as_str().unwrap())).expect("flow");
+    let tolerance = f64_of(&golden["flow"]["tolerance"]);
+    let points = pairs(&golden["flow"]["points"]);
+    for (p, expected) in points
+        .iter()
+        .zip(golden["flow"]["log_g"].as_array().unwrap())
+    {
+        let got = flow.log_density(&Vector2::new(p[0], p[1]));
+        assert!(
+            (got - f64_of(expected)).abs() < tolerance,
+            "log G{p:?}: {got} vs {expected}"
+        );
+    }
+
+    let model =
+        upose3d::density::rle_density(Some(&dir().join(golden["flow_file"].as_str().unwrap())))
+            .expect("rle density");
+    for example in golden["rle_nll"]["examples"].as_array().unwrap() {
+        let [x, mu, sigma] = ["x", "mu", "sigma"].map(|k| {
+            let p = pairs(&Value::Array(vec![example[k].clone()]))[0];
+            Vector2::new(p[0], p[1])
+        });
+        let density = KeypointDensity::new(mu, sigma, model.clone()).expect("valid sigma");
+        let got = density.evaluate(&x).value;
+        let expected = f64_of(&example["neg_log_p"]);
+        // The formula itself, exactly: Σ log σ − log G(r) + Σ (log 2b + |r| / b).
+        let r = density.residual(&x);
+        let b = std::f64::consts::FRAC_1_SQRT_2;
+        let exact = sigma.x.ln() + sigma.y.ln() - flow.log_density(&r)
+            + r.iter().map(|v| (2.0 * b).ln() + v.abs() / b).sum::<f64>();
+        assert!(
+            (exact - expected).abs() < f64_of(&golden["rle_nll"]["tolerance"]),
+            "{}: exact -log P {exact} vs {expected}",
+            example["joint"]
+        );
+        // What the MLE evaluates: the same with the Laplace kink rounded
+        // (`|r|` → `sqrt(r² + δ²) − δ`) and the flow read from its table.
+        let rounded = exact
+            + r.iter()
+                .map(|v| {
+                    ((v * v + LAPLACE_SMOOTHING * LAPLACE_SMOOTHING).sqrt()
+                        - LAPLACE_SMOOTHING
+                        - v.abs())
+                        / b
+                })
+                .sum::<f64>();
+        assert!(
+            (got - rounded).abs() < TABULATED_NLL_TOLERANCE,
+            "{}: served -log P {got} vs {rounded} (exact {exact})",
+            example["joint"]
+        );
+    }
+}
