@@ -57,13 +57,17 @@ struct EvalArgs {
     /// Folder of the camera-scaling sets (`scaling_v1_views{N}.json`); none: skipped.
     #[arg(long, default_value = "training/.cache/bench")]
     scaling_dir: PathBuf,
-    /// Methods on the main set (dlt, ransac, exclusion, mle, upose3d).
+    /// Methods on the main set (dlt, ransac, exclusion, mle, upose3d, and
+    /// mle+temporal, upose3d+temporal: the whole stored clip with the acceleration prior).
     #[arg(
         long,
         value_delimiter = ',',
-        default_value = "dlt,ransac,exclusion,mle,upose3d"
+        default_value = "dlt,ransac,exclusion,mle,upose3d,mle+temporal,upose3d+temporal"
     )]
     methods: Vec<String>,
+    /// The temporal methods' acceleration prior, mm per frame² per axis.
+    #[arg(long, default_value_t = upose3d::eval::DEFAULT_ACCELERATION_SD_MM)]
+    acceleration_sd_mm: f64,
     /// Methods on the scaling sets.
     #[arg(
         long,
@@ -335,7 +339,7 @@ fn eval_methods(names: &[String]) -> anyhow::Result<Vec<EvalMethod>> {
         .iter()
         .map(|n| {
             EvalMethod::from_name(n.trim()).with_context(|| {
-                format!("unknown method `{n}` (dlt, ransac, exclusion, mle, upose3d)")
+                format!("unknown method `{n}` (dlt, ransac, exclusion, mle, upose3d, mle+temporal, upose3d+temporal)")
             })
         })
         .collect()
@@ -362,6 +366,7 @@ async fn eval(args: EvalArgs) -> anyhow::Result<()> {
         scaling_sets: report::scaling_files(&args.scaling_dir),
         scaling_methods,
         limit: args.limit,
+        acceleration_sd_mm: args.acceleration_sd_mm,
     };
     eprintln!(
         "main set {}, {} scaling sets, {} rayon threads",

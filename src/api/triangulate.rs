@@ -19,8 +19,8 @@ use crate::camera::{cameras_from_specs, Camera, CameraSpec};
 use crate::compiler::RefinedClip;
 use crate::density::{ResidualModel, DEFAULT_STUDENT_DOF, RLE_LAPLACE_SCALE};
 use crate::triangulate::mle::{
-    mle_clip, sigma_from_score, CompilerBranch, MleEstimate, MleParams, Solver3d, ViewKeypoints,
-    DEFAULT_SIGMA_PX,
+    mle_clip, refine_trajectories, sigma_from_score, CompilerBranch, MleEstimate, MleParams,
+    Solver3d, TemporalParams, ViewKeypoints, DEFAULT_SIGMA_PX,
 };
 use crate::triangulate::{
     self, weight_from_sigma, JointEstimate, RansacParams, TriangulationParams, ViewObservations,
@@ -142,6 +142,7 @@ pub async fn solve_clip(
     let method = options.method;
     let solve = solver_for(options)?;
     let min_views = options.min_views.unwrap_or(triangulate::MIN_VIEWS);
+    let temporal = temporal_for(options, &clip.units)?;
     let mut timing_ms = BTreeMap::new();
 
     let refined = match solve {
@@ -175,7 +176,13 @@ pub async fn solve_clip(
             keypoints: r,
             model: &c.density,
         });
-        let frames = run_solver(&clip, &solve, min_views, compiler.as_ref());
+        let frames = run_solver(
+            &clip,
+            &solve,
+            min_views,
+            compiler.as_ref(),
+            temporal.as_ref(),
+        );
         (clip, refined.map(|(_, r)| r), frames)
     })
     .await
@@ -213,7 +220,38 @@ pub fn solve_without_compiler(
         ));
     }
     let min_views = options.min_views.unwrap_or(triangulate::MIN_VIEWS);
-    run_solver(clip, &solve, min_views, None)
+    let temporal = temporal_for(options, &clip.units)?;
+    run_solver(clip, &solve, min_views, None, temporal.as_ref())
+}
+
+/// Most Newton iterations of a trajectory refinement.
+const TEMPORAL_MAX_ITERATIONS: usize = 30;
+
+/// The trajectory refinement `options.acceleration_sd` asks for (`mle`, `upose3d`).
+fn temporal_for(
+    options: &TriangulateOptions,
+    units: &str,
+) -> Result<Option<TemporalParams>, ApiError> {
+    let Some(sd) = options.acceleration_sd else {
+        return Ok(None);
+    };
+    if !(sd.is_finite() && sd > 0.0) {
+        return Err(ApiError::invalid(
+            "options.acceleration_sd",
+            "must be a positive number (rig units per frame²)",
+        ));
+    }
+    if !matches!(options.method, Method::Mle | Method::Upose3d) {
+        return Err(ApiError::invalid(
+            "options.acceleration_sd",
+            "applies to methods `mle` and `upose3d`",
+        ));
+    }
+    Ok(Some(TemporalParams {
+        acceleration_sd: sd,
+        max_iterations: TEMPORAL_MAX_ITERATIONS,
+        tolerance: MleParams::for_units(units).tolerance,
+    }))
 }
 
 /// Runs the solver over the clip and formats every frame.
@@ -222,6 +260,7 @@ fn run_solver(
     solve: &Solve,
     min_views: usize,
     compiler: Option<&CompilerBranch<'_>>,
+    temporal: Option<&TemporalParams>,
 ) -> Result<Vec<FrameOutput>, ApiError> {
     match solve {
         Solve::Native(method) => {
@@ -247,7 +286,18 @@ fn run_solver(
                 ..MleParams::for_units(&clip.units)
             };
             let model = clip.image_density.as_ref().unwrap_or(model);
-            let estimates = mle_clip(&clip.cameras, &clip.frames, model, None, min_views, &params);
+            let mut estimates =
+                mle_clip(&clip.cameras, &clip.frames, model, None, min_views, &params);
+            if let Some(temporal) = temporal {
+                refine_trajectories(
+                    &clip.cameras,
+                    &clip.frames,
+                    model,
+                    None,
+                    &mut estimates,
+                    temporal,
+                );
+            }
             Ok(estimates
                 .iter()
                 .map(|frame| mle_frame_output(&clip.cameras, frame))
@@ -265,7 +315,7 @@ fn run_solver(
                     dof: DEFAULT_STUDENT_DOF,
                 });
             let limit = max_sigma_3d.unwrap_or(DEFAULT_MAX_SIGMA_3D_MM / mm_per_unit(&clip.units));
-            let estimates = mle_clip(
+            let mut estimates = mle_clip(
                 &clip.cameras,
                 &clip.frames,
                 &image,
@@ -273,6 +323,16 @@ fn run_solver(
                 min_views,
                 &params,
             );
+            if let Some(temporal) = temporal {
+                refine_trajectories(
+                    &clip.cameras,
+                    &clip.frames,
+                    &image,
+                    compiler,
+                    &mut estimates,
+                    temporal,
+                );
+            }
             let confident: Vec<Vec<Option<MleEstimate>>> = estimates
                 .into_iter()
                 .map(|frame| {

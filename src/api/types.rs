@@ -85,6 +85,11 @@ pub struct TriangulateOptions {
     /// upose3d: a joint whose largest 3D standard deviation exceeds this (rig units) is null.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_sigma_3d: Option<f64>,
+    /// `mle`, `upose3d`: solve each joint's trajectory over the request's frames with
+    /// a Gaussian prior of this standard deviation on its acceleration per axis (rig
+    /// units per frame²); absent: every frame on its own.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub acceleration_sd: Option<f64>,
 }
 
 /// One view of one frame: 2D keypoints in raw (distorted) image pixels.
@@ -201,6 +206,10 @@ pub struct PosesOptions {
     /// upose3d: a joint whose largest 3D standard deviation exceeds this (rig units) is null.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_sigma_3d: Option<f64>,
+    /// As in `/v1/triangulate`: trajectories over the request's frames with this
+    /// acceleration standard deviation (rig units per frame²).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub acceleration_sd: Option<f64>,
 }
 
 impl PosesOptions {
@@ -214,6 +223,7 @@ impl PosesOptions {
             density: self.density,
             solver: self.solver,
             max_sigma_3d: self.max_sigma_3d,
+            acceleration_sd: self.acceleration_sd,
         }
     }
 }

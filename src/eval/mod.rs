@@ -71,13 +71,25 @@ pub struct EvalConfig {
     pub scaling_methods: Vec<EvalMethod>,
     /// Score only the first N samples of every set.
     pub limit: Option<usize>,
+    /// The temporal methods' acceleration prior, mm per frame² per axis.
+    pub acceleration_sd_mm: f64,
 }
+
+/// Default acceleration prior of the temporal methods: the per-axis RMS acceleration
+/// of the validation motions (3.2 mm/frame² on `scaling_v1_views4.json`, a draw apart
+/// from the scored set), rounded.
+pub const DEFAULT_ACCELERATION_SD_MM: f64 = 3.0;
 
 /// Frames per solve: the loaded compiler's window (1 without one).
 fn window_of(state: &AppState, methods: &[EvalMethod]) -> Result<usize, EvalError> {
     match state.compiler().flatten() {
         Some(compiler) => Ok(compiler.window.max(1)),
-        None if methods.contains(&EvalMethod::Upose3d) => Err(EvalError::NoCompiler),
+        None if methods
+            .iter()
+            .any(|m| matches!(m, EvalMethod::Upose3d | EvalMethod::Upose3dTemporal)) =>
+        {
+            Err(EvalError::NoCompiler)
+        }
         None => Ok(1),
     }
 }
@@ -96,12 +108,13 @@ pub async fn evaluate_set(
     state: &AppState,
     set: &BenchSet,
     methods: &[EvalMethod],
+    acceleration_sd_mm: f64,
     progress: &mut dyn FnMut(&BenchSet, EvalMethod, &Predictions),
 ) -> Result<SetReport, EvalError> {
     let window = window_of(state, methods)?;
     let mut predictions = Vec::with_capacity(methods.len());
     for &method in methods {
-        let p = predict(state, set, method, window).await?;
+        let p = predict(state, set, method, window, acceleration_sd_mm).await?;
         progress(set, method, &p);
         predictions.push(p);
     }
@@ -115,12 +128,28 @@ pub async fn run_eval(
     progress: &mut dyn FnMut(&BenchSet, EvalMethod, &Predictions),
 ) -> Result<(SetReport, Vec<SetReport>), EvalError> {
     let main = read_set(&config.main_set, config.limit)?;
-    let main_report = evaluate_set(state, &main, &config.methods, progress).await?;
+    let main_report = evaluate_set(
+        state,
+        &main,
+        &config.methods,
+        config.acceleration_sd_mm,
+        progress,
+    )
+    .await?;
     drop(main);
     let mut scaling = Vec::with_capacity(config.scaling_sets.len());
     for path in &config.scaling_sets {
         let set = read_set(path, config.limit)?;
-        scaling.push(evaluate_set(state, &set, &config.scaling_methods, progress).await?);
+        scaling.push(
+            evaluate_set(
+                state,
+                &set,
+                &config.scaling_methods,
+                config.acceleration_sd_mm,
+                progress,
+            )
+            .await?,
+        );
     }
     scaling.sort_by_key(|r| r.views);
     Ok((main_report, scaling))

@@ -24,15 +24,21 @@ pub enum EvalMethod {
     Exclusion,
     Mle,
     Upose3d,
+    /// `mle` over the whole stored clip with the acceleration prior.
+    MleTemporal,
+    /// `upose3d` over the whole stored clip with the acceleration prior.
+    Upose3dTemporal,
 }
 
 impl EvalMethod {
-    pub const ALL: [EvalMethod; 5] = [
+    pub const ALL: [EvalMethod; 7] = [
         EvalMethod::Dlt,
         EvalMethod::Ransac,
         EvalMethod::Exclusion,
         EvalMethod::Mle,
         EvalMethod::Upose3d,
+        EvalMethod::MleTemporal,
+        EvalMethod::Upose3dTemporal,
     ];
 
     pub fn name(self) -> &'static str {
@@ -42,7 +48,14 @@ impl EvalMethod {
             EvalMethod::Exclusion => "exclusion",
             EvalMethod::Mle => "mle",
             EvalMethod::Upose3d => "upose3d",
+            EvalMethod::MleTemporal => "mle+temporal",
+            EvalMethod::Upose3dTemporal => "upose3d+temporal",
         }
+    }
+
+    /// Whether the method solves the whole stored clip with the acceleration prior.
+    pub fn temporal(self) -> bool {
+        matches!(self, EvalMethod::MleTemporal | EvalMethod::Upose3dTemporal)
     }
 
     /// Parses a method name.
@@ -55,8 +68,8 @@ impl EvalMethod {
         match self {
             EvalMethod::Dlt => Some(Method::Dlt),
             EvalMethod::Ransac => Some(Method::Ransac),
-            EvalMethod::Mle => Some(Method::Mle),
-            EvalMethod::Upose3d => Some(Method::Upose3d),
+            EvalMethod::Mle | EvalMethod::MleTemporal => Some(Method::Mle),
+            EvalMethod::Upose3d | EvalMethod::Upose3dTemporal => Some(Method::Upose3d),
             EvalMethod::Exclusion => None,
         }
     }
@@ -75,13 +88,20 @@ pub struct Predictions {
 }
 
 /// Runs `method` over every sample of `set`, `window` frames per solve centred on the
-/// scored frame.
+/// scored frame (the temporal methods: the whole stored clip, with
+/// `acceleration_sd` in the set's units per frame²).
 pub async fn predict(
     state: &AppState,
     set: &BenchSet,
     method: EvalMethod,
     window: usize,
+    acceleration_sd: f64,
 ) -> Result<Predictions, EvalError> {
+    let window = if method.temporal() {
+        set.clip_frames()
+    } else {
+        window
+    };
     let (frames, scored) = set.window_around_centre(window)?;
     let mut out = Predictions {
         method,
@@ -91,7 +111,10 @@ pub async fn predict(
         window,
     };
     for sample in &set.samples {
-        let request = set.request(sample, frames.clone(), method.served().unwrap_or_default());
+        let mut request = set.request(sample, frames.clone(), method.served().unwrap_or_default());
+        if method.temporal() {
+            request.options.acceleration_sd = Some(acceleration_sd);
+        }
         let failed = |message: String| EvalError::Sample {
             method: method.name(),
             sample: sample.id,

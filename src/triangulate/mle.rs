@@ -15,8 +15,11 @@ use argmin::solver::quasinewton::LBFGS;
 use nalgebra::{Matrix2x3, Matrix3, Vector2, Vector3};
 
 use super::{JointEstimate, TriangulateError};
+
+mod temporal;
 use crate::camera::Camera;
 use crate::density::{KeypointDensity, ResidualModel};
+pub use temporal::{refine_trajectories, TemporalParams};
 
 /// Default step tolerance, in millimetres (scaled to the rig's units).
 pub const DEFAULT_TOLERANCE_MM: f64 = 1e-3;

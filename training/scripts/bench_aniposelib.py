@@ -111,7 +111,12 @@ except ImportError:  # pragma: no cover
 
 REPO = bs.REPO
 DEFAULT_OUTPUT = REPO / "docs" / "benchmarks" / "aniposelib_comparison.json"
-SERVER_METHODS = ("dlt", "ransac", "mle", "upose3d")
+SERVER_METHODS = ("dlt", "ransac", "mle", "upose3d", "mle_temporal", "upose3d_temporal")
+#: Server methods that get the whole stored clip with the acceleration prior
+#: (`options.acceleration_sd`, mm per frame^2; `upose3d eval`'s default, the per-axis RMS
+#: acceleration of the validation motions on a draw apart from this set, rounded).
+TEMPORAL_METHODS = {"mle_temporal": "mle", "upose3d_temporal": "upose3d"}
+ACCELERATION_SD_MM = 3.0
 PROJECTION_TOL_PX = 1e-6
 
 #: The COCO-17 skeleton (pycocotools' 19 pairs), by name.
@@ -169,6 +174,8 @@ SINGLE_FRAME_VARIANTS = {
 #: The pipeline the product claim is tested against, and ours.
 ANI_BEST_PATH = "ani.optim"
 OURS = "srv.upose3d"
+#: Our paths the claim is checked for: per frame (T = the compiler's window) and over the clip.
+OURS_CLAIMED = (OURS, "srv.upose3d_temporal", "srv.mle_temporal")
 
 
 # ---------------------------------------------------------------- cameras
@@ -399,23 +406,28 @@ def run_server(args, samples, joints, centre, clip_frames):
         lo, hi = centre - window // 2, centre + window // 2 + 1
         score_index = window // 2
         # Warm-up (not scored, not timed): one request per method.
+        def request(s: dict, m: str) -> tuple[bytes, int]:
+            if m in TEMPORAL_METHODS:
+                options = {"method": TEMPORAL_METHODS[m], "acceleration_sd": ACCELERATION_SD_MM}
+                return json.dumps({"cameras": s["cameras"], "joints": joints, "frames": s["frames"],
+                                   "options": options}).encode(), centre  # fmt: skip
+            return json.dumps({"cameras": s["cameras"], "joints": joints, "frames": s["frames"][lo:hi],
+                               "options": {"method": m}}).encode(), score_index  # fmt: skip
+
         for m in SERVER_METHODS:
-            s = samples[0]
-            body = json.dumps({"cameras": s["cameras"], "joints": joints, "frames": s["frames"][lo:hi],
-                               "options": {"method": m}}).encode()  # fmt: skip
-            http.call("POST", "/v1/triangulate", body)
+            http.call("POST", "/v1/triangulate", request(samples[0], m)[0])
         for m in SERVER_METHODS:
             key = f"srv.{m}"
+            frames_sent = clip_frames if m in TEMPORAL_METHODS else window
             for n, s in enumerate(samples):
-                body = json.dumps({"cameras": s["cameras"], "joints": joints, "frames": s["frames"][lo:hi],
-                                   "options": {"method": m}}).encode()  # fmt: skip
+                body, scored = request(s, m)
                 status, doc, _, ms = http.call("POST", "/v1/triangulate", body)
-                if status != 200 or not isinstance(doc, dict) or len(doc.get("frames", [])) != window:
+                if status != 200 or not isinstance(doc, dict) or len(doc.get("frames", [])) != frames_sent:
                     failed[key] += 1
                     continue
                 client[key].append(ms)
                 timing[key].append(float(doc.get("timing_ms", {}).get("total", np.nan)))
-                for j, p in enumerate(doc["frames"][score_index]["keypoints3d"]):
+                for j, p in enumerate(doc["frames"][scored]["keypoints3d"]):
                     if p is not None and len(p) == 3 and all(np.isfinite(p)):
                         X[key][n, j] = p
         # Same-work timing: upose3d on all T frames of the clip in one request.
@@ -592,16 +604,20 @@ def main(argv=None) -> int:
     methods = list(Xs) + list(Xa)
     results, common = score(methods, X, gt, groups)
     for m in Xs:
+        sent = clip_frames if m.removeprefix("srv.") in TEMPORAL_METHODS else srv_meta["window"]
         results[m]["timing"] = {
-            "frames_per_request": srv_meta["window"],
+            "frames_per_request": sent,
             "server_total_ms": bs.stats(srv_timing[m]),
             "client_round_trip_ms": bs.stats(srv_client[m]),
             "server_total_s": float(np.nansum(srv_timing[m]) / 1e3),
             "client_total_s": float(np.sum(srv_client[m]) / 1e3),
-            "per_frame_ms_mean_server": float(np.nanmean(srv_timing[m]) / srv_meta["window"]) if srv_timing[m] else None,
-            "per_frame_ms_mean_client": float(np.mean(srv_client[m]) / srv_meta["window"]) if srv_client[m] else None,
-            "per_frame_ms_median_server": float(np.nanmedian(srv_timing[m]) / srv_meta["window"]) if srv_timing[m] else None,
+            "per_frame_ms_mean_server": float(np.nanmean(srv_timing[m]) / sent) if srv_timing[m] else None,
+            "per_frame_ms_mean_client": float(np.mean(srv_client[m]) / sent) if srv_client[m] else None,
+            "per_frame_ms_median_server": float(np.nanmedian(srv_timing[m]) / sent) if srv_timing[m] else None,
         }  # fmt: skip
+        if m.removeprefix("srv.") in TEMPORAL_METHODS:
+            results[m]["description"] = (f"{TEMPORAL_METHODS[m.removeprefix('srv.')]} over all {clip_frames} frames in one request, "
+                                         f"acceleration_sd {ACCELERATION_SD_MM} mm/frame^2; centre frame scored")  # fmt: skip
         results[m]["failed_requests"] = srv_meta["failed_requests"][m]
     for m in Xa:
         frames = 1 if m in SINGLE_FRAME_VARIANTS else clip_frames
@@ -633,9 +649,9 @@ def main(argv=None) -> int:
     ani_ranked = sorted(Xa, key=lambda m: results[m]["mpjpe_mm"]["mean"] if results[m]["mpjpe_mm"]["mean"] is not None else np.inf)
     best_ani = ani_ranked[0]
     claim = {}
-    for ref in dict.fromkeys([ANI_BEST_PATH, best_ani]):
-        u, a = results[OURS], results[ref]
-        claim[ref] = {
+    for ours, ref in [(o, r) for o in OURS_CLAIMED for r in dict.fromkeys([ANI_BEST_PATH, best_ani])]:
+        u, a = results[ours], results[ref]
+        claim.setdefault(ours, {})[ref] = {
             "mpjpe_mean_ratio_ours_over_theirs": u["mpjpe_mm"]["mean"] / a["mpjpe_mm"]["mean"],
             "mpjpe_median_ratio_ours_over_theirs": u["mpjpe_mm"]["median"] / a["mpjpe_mm"]["median"],
             "pa_mpjpe_mean_ratio": u["pa_mpjpe_mm"]["mean"] / a["pa_mpjpe_mm"]["mean"],
@@ -643,8 +659,8 @@ def main(argv=None) -> int:
             "more_accurate_mean": bool(u["mpjpe_mm"]["mean"] < a["mpjpe_mm"]["mean"]),
             "more_accurate_median": bool(u["mpjpe_mm"]["median"] < a["mpjpe_mm"]["median"]),
             "time_per_frame_ratio_ours_over_theirs": {
-                "server_timing_ms_window_requests": per_frame(OURS, "server") / per_frame(ref),
-                "client_round_trip_window_requests": per_frame(OURS, "client") / per_frame(ref),
+                "server_timing_ms_window_requests": per_frame(ours, "server") / per_frame(ref),
+                "client_round_trip_window_requests": per_frame(ours, "client") / per_frame(ref),
                 "server_timing_ms_whole_clip_requests": (clip_summary["per_frame_ms_mean_server"] or np.nan) / per_frame(ref),
             },
             "theirs_time_per_frame_ms": per_frame(ref),
@@ -748,9 +764,9 @@ def main(argv=None) -> int:
         print(f"| {g} | {row['joints']} | {row['common_joints']} | "
               + " | ".join(fmt(results[m]["per_corruption"][g]["mpjpe_mm"]["mean"]) for m in methods) + " |")  # fmt: skip
     print()
-    for ref, c in claim.items():
+    for ours, ref, c in [(o, r, c) for o, by_ref in claim.items() for r, c in by_ref.items()]:
         tr = c["time_per_frame_ratio_ours_over_theirs"]
-        print(f"- {OURS} vs {ref}: MPJPE mean ratio {c['mpjpe_mean_ratio_ours_over_theirs']:.3f}, median ratio "
+        print(f"- {ours} vs {ref}: MPJPE mean ratio {c['mpjpe_mean_ratio_ours_over_theirs']:.3f}, median ratio "
               f"{c['mpjpe_median_ratio_ours_over_theirs']:.3f}, PCK {100 * c['pck50_ours_minus_theirs']:+.1f} pt; "
               f"time per frame ours/theirs {tr['server_timing_ms_window_requests']:.4f} (server timing), "
               f"{tr['client_round_trip_window_requests']:.4f} (client round trip), "
