@@ -36,14 +36,7 @@ fn json_view(camera: usize, bytes: &[u8]) -> Value {
 }
 
 async fn post(server: &Server, body: &Value) -> (u16, Value) {
-    let response = reqwest::Client::new()
-        .post(server.url("/v1/poses"))
-        .json(body)
-        .send()
-        .await
-        .expect("POST");
-    let status = response.status().as_u16();
-    (status, response.json().await.unwrap_or(Value::Null))
+    common::post_json(server, "/v1/poses", body).await
 }
 
 fn point(body: &Value, joint: &str) -> Option<[f64; 3]> {

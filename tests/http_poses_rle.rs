@@ -36,14 +36,7 @@ fn view(camera: usize, bbox: Option<[f64; 4]>) -> Value {
 }
 
 async fn post(server: &Server, body: &Value) -> (u16, Value) {
-    let response = reqwest::Client::new()
-        .post(server.url("/v1/poses"))
-        .json(body)
-        .send()
-        .await
-        .expect("POST");
-    let status = response.status().as_u16();
-    (status, response.json().await.unwrap_or(Value::Null))
+    common::post_json(server, "/v1/poses", body).await
 }
 
 /// The fixture estimator's keypoints on camera `camera`'s frame and `bbox`, in process.

@@ -314,3 +314,15 @@ pub async fn register_s00_rig(server: &Server, id: &str) {
         response.status()
     );
 }
+
+/// POSTs a JSON body; the status and the JSON answer (null when it is not JSON).
+pub async fn post_json(server: &Server, path: &str, body: &Value) -> (u16, Value) {
+    let response = reqwest::Client::new()
+        .post(server.url(path))
+        .json(body)
+        .send()
+        .await
+        .expect("POST");
+    let status = response.status().as_u16();
+    (status, response.json().await.unwrap_or(Value::Null))
+}

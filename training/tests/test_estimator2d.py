@@ -108,7 +108,7 @@ def test_flip_relabels_left_and_right():
     cfg = E.PRESETS["hrnet-tiny"]
     points = np.column_stack([np.linspace(40, 120, 17), np.linspace(30, 90, 17)])
     ds = T2.CocoKeypoints(coco_people(points), cfg, train=True, loader=lambda _: np.zeros((120, 160, 3), np.uint8), seed=1)
-    ds._augmentation = lambda: (1.0, 0.0, True)
+    ds.augmentation = lambda person, rng: T2.Augmentation(person.bbox, 1.0, 0.0, True)
     item = ds[0]
     left, right = cfg.joint_names.index("left_wrist"), cfg.joint_names.index("right_wrist")
     # After a mirror, the slot "left_wrist" holds the (mirrored) right wrist: mirrored x order flips.

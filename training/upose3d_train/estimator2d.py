@@ -41,6 +41,8 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 #: Default crop (height, width) of the COCO top-down estimators.
 DEFAULT_INPUT_SIZE = (256, 192)
 SIGMA_EPS = 1e-4
+#: Xavier gain of the RLE head's output layers (the RLE reference implementation's 0.01).
+HEAD_INIT_GAIN = 0.01
 FAMILIES = ("hrnet", "cpn")
 #: HRNet stem output channels and the stage-1 bottleneck planes.
 STEM_CHANNELS = 64
@@ -57,6 +59,8 @@ class HRNetConfig:
 
     width: int = 32
     stage1_blocks: int = 4
+    # Stem output channels (stage-1 bottleneck planes); 64 in the paper, smaller only for test fixtures.
+    stem_channels: int = STEM_CHANNELS
     # (modules, blocks per branch) of stages 2, 3, 4 (official: 1, 4, 3 modules of 4 blocks).
     stage_modules: tuple[int, int, int] = (1, 4, 3)
     blocks: int = 4
@@ -97,11 +101,34 @@ class Estimator2dConfig:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    @classmethod
+    def from_dict(cls, data: dict) -> "Estimator2dConfig":
+        """Inverse of ``to_dict`` (checkpoints and the ``architecture`` metadata)."""
+        values = dict(data)
+        values["hrnet"] = HRNetConfig(**{**values.get("hrnet", {}), "stage_modules": tuple(values.get("hrnet", {}).get("stage_modules", (1, 4, 3)))})
+        cpn = dict(values.get("cpn", {}))
+        if "resnet_layers" in cpn:
+            cpn["resnet_layers"] = tuple(cpn["resnet_layers"])
+        values["cpn"] = CPNConfig(**cpn)
+        values["joint_names"] = tuple(values.get("joint_names", skeleton.COCO_17))
+        values["input_size"] = tuple(values.get("input_size", DEFAULT_INPUT_SIZE))
+        return cls(**values)
 
+
+#: The paper's input resolutions (height, width).
+RESOLUTIONS = {"256x192": (256, 192), "384x288": (384, 288)}
+_BACKBONES = {
+    "hrnet-w32": dict(family="hrnet", hrnet=HRNetConfig(width=32)),
+    "hrnet-w48": dict(family="hrnet", hrnet=HRNetConfig(width=48)),
+    "cpn-resnet50": dict(family="cpn"),
+}
+#: ``<backbone>-<H>x<W>`` for every backbone and resolution; the short names are the
+#: usual pairings (HRNet-W32 and CPN at 256x192, HRNet-W48 at 384x288).
 PRESETS = {
-    "hrnet-w32": Estimator2dConfig(family="hrnet", hrnet=HRNetConfig(width=32)),
-    "hrnet-w48": Estimator2dConfig(family="hrnet", hrnet=HRNetConfig(width=48), input_size=(384, 288)),
-    "cpn-resnet50": Estimator2dConfig(family="cpn"),
+    **{f"{name}-{res}": Estimator2dConfig(**spec, input_size=size) for name, spec in _BACKBONES.items() for res, size in RESOLUTIONS.items()},
+    "hrnet-w32": Estimator2dConfig(**_BACKBONES["hrnet-w32"], input_size=RESOLUTIONS["256x192"]),
+    "hrnet-w48": Estimator2dConfig(**_BACKBONES["hrnet-w48"], input_size=RESOLUTIONS["384x288"]),
+    "cpn-resnet50": Estimator2dConfig(**_BACKBONES["cpn-resnet50"], input_size=RESOLUTIONS["256x192"]),
     # Tiny variants for tests.
     "hrnet-tiny": Estimator2dConfig(
         family="hrnet", hrnet=HRNetConfig(width=4, stage1_blocks=1, stage_modules=(1, 1, 1), blocks=1), input_size=(64, 48),
@@ -221,13 +248,14 @@ class HRNet(nn.Module):
 
     def __init__(self, cfg: HRNetConfig) -> None:
         super().__init__()
-        self.stem = nn.Sequential(conv_bn(3, STEM_CHANNELS, 3, 2), conv_bn(STEM_CHANNELS, STEM_CHANNELS, 3, 2))
-        layer1 = [Bottleneck(STEM_CHANNELS, STEM_CHANNELS)]
-        layer1 += [Bottleneck(STEM_CHANNELS * Bottleneck.expansion, STEM_CHANNELS) for _ in range(cfg.stage1_blocks - 1)]
+        stem = cfg.stem_channels
+        self.stem = nn.Sequential(conv_bn(3, stem, 3, 2), conv_bn(stem, stem, 3, 2))
+        layer1 = [Bottleneck(stem, stem)]
+        layer1 += [Bottleneck(stem * Bottleneck.expansion, stem) for _ in range(cfg.stage1_blocks - 1)]
         self.layer1 = nn.Sequential(*layer1)
         widths = cfg.branch_channels
         stages, transitions = [], []
-        previous = (STEM_CHANNELS * Bottleneck.expansion,)
+        previous = (stem * Bottleneck.expansion,)
         for stage, modules in enumerate(cfg.stage_modules, start=2):
             channels = widths[:stage]
             transitions.append(Transition(previous, channels))
@@ -317,6 +345,12 @@ class RleHead2d(nn.Module):
         self.joints = joints
         self.mu = nn.Linear(features, joints * 2)
         self.sigma = nn.Linear(features, joints * 2)
+        # As the RLE reference code: tiny output weights, so training starts at mu = crop centre and
+        # sigma = 1/2 whatever the scale of the pooled features (HRNet's are O(1)-O(10) in train mode);
+        # the default init gives residuals of ~100 sigma and a first loss in the thousands.
+        for layer in (self.mu, self.sigma):
+            nn.init.xavier_uniform_(layer.weight, gain=HEAD_INIT_GAIN)
+            nn.init.zeros_(layer.bias)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mu = self.mu(x).reshape(-1, self.joints, 2)

@@ -408,16 +408,26 @@ def save_checkpoint(path: Path, model, optimizer, step: int, cfg: TrainConfig, b
         "best": best,
         "saved_at": time.time(),
     }
+    write_checkpoint_file(state, path)
+
+
+def write_checkpoint_file(state: dict, path: Path) -> None:
+    """``torch.save`` to a temporary file, then rename: a crash never leaves half a checkpoint."""
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(state, tmp)
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: Path) -> dict:
+def read_checkpoint_file(path: Path, fmt: str, what: str) -> dict:
+    """A checkpoint of ``format`` ``fmt``; ``ValueError`` naming ``what`` for anything else."""
     state = torch.load(path, map_location="cpu", weights_only=False)
-    if state.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a compiler checkpoint")
+    if state.get("format") != fmt:
+        raise ValueError(f"{path} is not a {what} checkpoint")
     return state
+
+
+def load_checkpoint(path: Path) -> dict:
+    return read_checkpoint_file(path, CHECKPOINT_FORMAT, "compiler")
 
 
 def model_from_checkpoint(path: Path) -> tuple[PoseCompiler, TrainConfig, dict]:
