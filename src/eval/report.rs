@@ -83,11 +83,13 @@ pub struct EvalReport {
 }
 
 /// The rows of the aniposelib charts, with their short labels.
-const CHART_COMPARISON_ROWS: [(&str, &str); 8] = [
+const CHART_COMPARISON_ROWS: [(&str, &str); 10] = [
     ("srv.dlt", "dlt"),
     ("srv.ransac", "ransac"),
     ("srv.mle", "mle"),
     ("srv.upose3d", "upose3d"),
+    ("srv.mle_temporal", "mle+T"),
+    ("srv.upose3d_temporal", "upose3d+T"),
     ("ani.dlt", "ani dlt"),
     ("ani.ransac", "ani ransac"),
     ("ani.optim", "ani CLI"),
@@ -442,11 +444,12 @@ impl EvalReport {
             let names: Vec<String> = rows
                 .iter()
                 .map(|r| {
-                    format!(
-                        "{} c{}",
-                        r.get("name").and_then(Value::as_str).unwrap_or("?"),
-                        number(r, &["concurrency"]).unwrap_or(0.0)
-                    )
+                    let name = r.get("name").and_then(Value::as_str).unwrap_or("?");
+                    let short = name
+                        .replace("triangulate ", "")
+                        .replace("poses 4v JPEG T=1", "poses")
+                        .replace("T=", "T");
+                    format!("{short} c{}", number(r, &["concurrency"]).unwrap_or(0.0))
                 })
                 .collect();
             let column = |key: &str| {

@@ -25,8 +25,10 @@ pub enum EvalMethod {
     Mle,
     Upose3d,
     /// `mle` over the whole stored clip with the acceleration prior.
+    #[serde(rename = "mle+temporal")]
     MleTemporal,
     /// `upose3d` over the whole stored clip with the acceleration prior.
+    #[serde(rename = "upose3d+temporal")]
     Upose3dTemporal,
 }
 
