@@ -146,6 +146,14 @@ fn poses_body() -> Vec<u8> {
     serde_json::to_vec(&json!({"rig": RIG, "frames": [{"views": views}]})).expect("serialize")
 }
 
+/// A path as the report shows it: relative to the repository when inside it.
+fn relative(path: &Path) -> String {
+    path.strip_prefix(repo_root())
+        .unwrap_or(path)
+        .display()
+        .to_string()
+}
+
 fn percentile(sorted: &[f64], q: f64) -> Option<f64> {
     if sorted.is_empty() {
         return None;
@@ -308,7 +316,7 @@ fn main() {
             "bound": {"seconds_per_scenario": args.seconds, "max_requests_per_scenario": args.max_requests},
             "server": {"models": models["models"].as_array().map(|m| m.iter().map(|m| m["name"].clone()).collect::<Vec<_>>()),
                        "pool_size": 1, "log": "warn,upose3d::server=info"},
-            "inputs": {"set4": args.set4.display().to_string(), "set8": args.set8.display().to_string(),
+            "inputs": {"set4": relative(&args.set4), "set8": relative(&args.set8),
                        "poses": "tests/fixtures/blazepose/cam0{1..4}_f050.jpg (1920x1088 JPEG, base64 JSON)"},
             "server_rss_ready_mib": rss_ready,
             "server_peak_rss_mib": peak,

@@ -115,6 +115,22 @@ async fn mle_recovers_exact_points_with_a_covariance_and_discounts_an_outlier_vi
 }
 
 #[tokio::test]
+async fn trajectories_recover_exact_points_and_long_clips_are_refused() {
+    let server = Server::start();
+    let mut body = request("mle");
+    body["options"]["acceleration_sd"] = json!(3.0);
+    let frame = body["frames"][0].clone();
+    body["frames"] = json!(vec![frame.clone(); 5]);
+    let (status, out) = post(&server, &body).await;
+    assert_eq!(status, 200, "{out}");
+    assert_points_within(&json!({"frames": [out["frames"][2].clone()]}), 1e-3);
+    body["frames"] = json!(vec![frame; 65]);
+    let (status, out) = post(&server, &body).await;
+    assert_eq!(status, 422, "{out}");
+    assert_eq!(out["error"]["field"], "options.acceleration_sd");
+}
+
+#[tokio::test]
 async fn a_joint_seen_by_one_view_is_null() {
     let server = Server::start();
     let mut body = request("dlt");

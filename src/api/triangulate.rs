@@ -142,7 +142,7 @@ pub async fn solve_clip(
     let method = options.method;
     let solve = solver_for(options)?;
     let min_views = options.min_views.unwrap_or(triangulate::MIN_VIEWS);
-    let temporal = temporal_for(options, &clip.units)?;
+    let temporal = temporal_for(options, &clip.units, clip.frames.len())?;
     let mut timing_ms = BTreeMap::new();
 
     let refined = match solve {
@@ -220,17 +220,22 @@ pub fn solve_without_compiler(
         ));
     }
     let min_views = options.min_views.unwrap_or(triangulate::MIN_VIEWS);
-    let temporal = temporal_for(options, &clip.units)?;
+    let temporal = temporal_for(options, &clip.units, clip.frames.len())?;
     run_solver(clip, &solve, min_views, None, temporal.as_ref())
 }
 
 /// Most Newton iterations of a trajectory refinement.
 const TEMPORAL_MAX_ITERATIONS: usize = 30;
+/// Most frames one request may refine as trajectories: the refinement solves a
+/// dense system of 3 × frames unknowns per joint (cubic in the frames), so longer
+/// takes go in consecutive requests.
+pub const MAX_TEMPORAL_FRAMES: usize = 64;
 
 /// The trajectory refinement `options.acceleration_sd` asks for (`mle`, `upose3d`).
 fn temporal_for(
     options: &TriangulateOptions,
     units: &str,
+    frames: usize,
 ) -> Result<Option<TemporalParams>, ApiError> {
     let Some(sd) = options.acceleration_sd else {
         return Ok(None);
@@ -245,6 +250,12 @@ fn temporal_for(
         return Err(ApiError::invalid(
             "options.acceleration_sd",
             "applies to methods `mle` and `upose3d`",
+        ));
+    }
+    if frames > MAX_TEMPORAL_FRAMES {
+        return Err(ApiError::invalid(
+            "options.acceleration_sd",
+            format!("{frames} frames; trajectories are refined over at most {MAX_TEMPORAL_FRAMES} frames per request"),
         ));
     }
     Ok(Some(TemporalParams {

@@ -430,6 +430,17 @@ def load_checkpoint(path: Path) -> dict:
     return read_checkpoint_file(path, CHECKPOINT_FORMAT, "compiler")
 
 
+def resume_state(checkpoint: Path | None, load, model: torch.nn.Module, optimizer) -> tuple[int, dict | None, float]:
+    """(step, best, elapsed seconds) of a run: restored from ``checkpoint`` (read by
+    ``load``) into ``model`` and ``optimizer`` when it exists, else a fresh start."""
+    if checkpoint is None or not checkpoint.is_file():
+        return 0, None, 0.0
+    state = load(checkpoint)
+    model.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    return state["step"], state["best"], state.get("elapsed_s", 0.0)
+
+
 def model_from_checkpoint(path: Path) -> tuple[PoseCompiler, TrainConfig, dict]:
     state = load_checkpoint(path)
     cfg = TrainConfig.from_dict(state["config"])
@@ -465,13 +476,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
     torch.manual_seed(cfg.seed)
     model = PoseCompiler(cfg.model)
     optimizer = make_optimizer(model, cfg.optim)
-    step, best, elapsed = 0, None, 0.0
     checkpoint = run_dir / CHECKPOINT_NAME
-    if resume and checkpoint.is_file():
-        state = load_checkpoint(checkpoint)
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        step, best, elapsed = state["step"], state["best"], state.get("elapsed_s", 0.0)
+    step, best, elapsed = resume_state(checkpoint if resume else None, load_checkpoint, model, optimizer)
     (run_dir / CONFIG_NAME).write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
     log.write({"event": "start", "step": step, "resumed": bool(resume and step > 0), "parameters": model.num_parameters(),
                "threads": cfg.threads, "workers": cfg.workers, "time": time.time()})  # fmt: skip

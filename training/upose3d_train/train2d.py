@@ -65,7 +65,7 @@ from . import __version__
 from . import compiler as comp
 from . import estimator2d as est
 from . import eval2d, skeleton
-from .train import OptimConfig, learning_rate, read_checkpoint_file, schedule_progress, write_checkpoint_file
+from .train import OptimConfig, learning_rate, read_checkpoint_file, resume_state, schedule_progress, write_checkpoint_file
 
 #: The person box is enlarged by this factor before cropping (the server's BOX_ROI_SCALE).
 BOX_PADDING = 1.25
@@ -551,13 +551,8 @@ def train(cfg: Train2dConfig, run_dir: Path, resume: bool = False, device: str =
     torch.manual_seed(cfg.seed)
     model = est.Estimator2d(cfg.model).to(dev)
     optimizer = make_optimizer(model, cfg.optim)
-    step, best, elapsed = 0, None, 0.0
     checkpoint = run_dir / CHECKPOINT_NAME
-    if resume and checkpoint.is_file():
-        state = load_checkpoint(checkpoint)
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        step, best, elapsed = state["step"], state["best"], state.get("elapsed_s", 0.0)
+    step, best, elapsed = resume_state(checkpoint if resume else None, load_checkpoint, model, optimizer)
     (run_dir / CONFIG_NAME).write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
     people = read_coco(Path(cfg.annotations), Path(cfg.images), cfg.model.num_joints)
     dataset = CocoKeypoints(people, cfg.model, train=True, loader=loader, seed=cfg.seed, half_body=cfg.half_body)
