@@ -1,6 +1,10 @@
 #!/usr/bin/env bash
 # The one test command (README "Run every test"; .ci/run calls it): sets up
-# everything a fresh machine lacks, then runs every Rust and Python test.
+# everything a fresh machine lacks, then runs every Rust and Python test, then the
+# golden and parity tests once more on other CPU code paths (issue 21: a golden
+# written on one CPU must hold on another).
+#
+# Env: UPOSE3D_SKIP_OTHER_CPU=1 skips that second pass (a quick local run).
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$here"
@@ -14,3 +18,7 @@ echo "== cargo test (library, HTTP and golden-vector tests)"
 cargo test --all-targets --locked --no-fail-fast
 echo "== pytest (model toolkit)"
 .venv/bin/python -m pytest -q training/tests
+
+if [[ "${UPOSE3D_SKIP_OTHER_CPU:-0}" != 1 ]]; then
+  scripts/test-other-cpu.sh
+fi

@@ -4,7 +4,13 @@
 //! `training/scripts/export_rle_golden.py`) loaded like any `models/` estimator; the
 //! crop affine, the crop pixels, the decoded keypoints and sigma in image pixels, the
 //! flow's log-density and the RLE negative log-likelihood the MLE uses, against the
-//! golden values of PyTorch and ONNX Runtime.
+//! golden values of PyTorch and ONNX Runtime. Tolerances (`tests/tolerance`):
+//! the crop bytes exactly, the affine and the flow to the float64 reordering
+//! tolerance, mu and sigma to the float32 model tolerance of their crop-pixel
+//! outputs (normwise) times the crop's scale; each also fails with one golden
+//! value moved by 10× its tolerance.
+
+mod tolerance;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -54,7 +60,6 @@ fn f64_of(v: &Value) -> f64 {
 #[tokio::test]
 async fn the_rust_rle_path_matches_pytorch_and_onnx_runtime() {
     let golden = golden();
-    let tolerance = f64_of(&golden["tolerance_px"]);
     let library = locate_ort_library(None).expect("scripts/setup-ort.sh has run");
     let environment = init_ort(&library).expect("ONNX Runtime");
     let options = RegistryOptions {
@@ -87,13 +92,15 @@ async fn the_rust_rle_path_matches_pytorch_and_onnx_runtime() {
         let offset = &case["image_from_crop"]["offset"];
         for r in 0..2 {
             for c in 0..2 {
+                let want = f64_of(&linear[r][c]);
                 assert!(
-                    (affine.linear[(r, c)] - f64_of(&linear[r][c])).abs() < 1e-9,
+                    (affine.linear[(r, c)] - want).abs() <= tolerance::f64_tolerance(want),
                     "{name}"
                 );
             }
+            let want = f64_of(&offset[r]);
             assert!(
-                (affine.offset[r] - f64_of(&offset[r])).abs() < 1e-9,
+                (affine.offset[r] - want).abs() <= tolerance::f64_tolerance(want),
                 "{name}"
             );
         }
@@ -109,19 +116,34 @@ async fn the_rust_rle_path_matches_pytorch_and_onnx_runtime() {
             .expect("inference");
         let mu: Vec<[f64; 2]> = poses[0].iter().map(|k| [k.xy.x, k.xy.y]).collect();
         let sigma: Vec<[f64; 2]> = poses[0].iter().map(|k| [k.sigma.x, k.sigma.y]).collect();
+        // The network's float32 outputs are in crop pixels; the image's are those
+        // times the crop's scale (plus an exact offset for mu).
+        let crop_scale = affine.linear.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+        let allowed = |crop_key: &str| {
+            let crop: Vec<f64> = pairs(&case[crop_key]).into_iter().flatten().collect();
+            tolerance::f32_model_atol(tolerance::max_abs(&crop)) * crop_scale
+        };
+        let (allowed_mu, allowed_sigma) = (allowed("crop_mu"), allowed("crop_sigma"));
         for (reference, key_mu, key_sigma) in
             [("ort", "mu_ort", "sigma_ort"), ("torch", "mu", "sigma")]
         {
-            let d_mu = max_difference(&mu, &pairs(&case[key_mu]));
-            let d_sigma = max_difference(&sigma, &pairs(&case[key_sigma]));
+            let (want_mu, mut want_sigma) = (pairs(&case[key_mu]), pairs(&case[key_sigma]));
+            let d_mu = max_difference(&mu, &want_mu);
+            let d_sigma = max_difference(&sigma, &want_sigma);
             assert!(
-                d_mu < tolerance,
-                "{name} vs {reference}: mu off by {d_mu} px"
+                d_mu <= allowed_mu,
+                "{name} vs {reference}: mu off by {d_mu} px (allowed {allowed_mu:e})"
             );
             assert!(
-                d_sigma < tolerance,
-                "{name} vs {reference}: sigma off by {d_sigma} px"
+                d_sigma <= allowed_sigma,
+                "{name} vs {reference}: sigma off by {d_sigma} px (allowed {allowed_sigma:e})"
             );
+            // Power: the smallest sigma moved by 10× the tolerance is caught.
+            let smallest = (0..want_sigma.len())
+                .min_by(|&a, &b| want_sigma[a][0].total_cmp(&want_sigma[b][0]))
+                .expect("joints");
+            want_sigma[smallest][0] += tolerance::POWER_FACTOR * allowed_sigma;
+            assert!(max_difference(&sigma, &want_sigma) > allowed_sigma);
         }
     }
 }
@@ -131,18 +153,22 @@ fn the_flow_and_the_rle_likelihood_match_the_toolkit() {
     let golden = golden();
     let flow =
         RealNvp::from_file(&dir().join(golden["flow_file"].as_str().unwrap())).expect("flow");
-    let tolerance = f64_of(&golden["flow"]["tolerance"]);
     let points = pairs(&golden["flow"]["points"]);
-    for (p, expected) in points
+    let got: Vec<f64> = points
         .iter()
-        .zip(golden["flow"]["log_g"].as_array().unwrap())
-    {
-        let got = flow.log_density(&Vector2::new(p[0], p[1]));
-        assert!(
-            (got - f64_of(expected)).abs() < tolerance,
-            "log G{p:?}: {got} vs {expected}"
-        );
+        .map(|p| flow.log_density(&Vector2::new(p[0], p[1])))
+        .collect();
+    let mut expected: Vec<f64> = golden["flow"]["log_g"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(f64_of)
+        .collect();
+    if let Some((i, got, want)) = tolerance::f64_mismatch(&got, &expected) {
+        panic!("log G{:?}: {got} vs {want}", points[i]);
     }
+    expected[0] += tolerance::POWER_FACTOR * tolerance::f64_tolerance(expected[0]);
+    assert!(tolerance::f64_mismatch(&got, &expected).is_some());
 
     let model =
         upose3d::density::rle_density(Some(&dir().join(golden["flow_file"].as_str().unwrap())))
@@ -161,10 +187,12 @@ fn the_flow_and_the_rle_likelihood_match_the_toolkit() {
         let exact = sigma.x.ln() + sigma.y.ln() - flow.log_density(&r)
             + r.iter().map(|v| (2.0 * b).ln() + v.abs() / b).sum::<f64>();
         assert!(
-            (exact - expected).abs() < f64_of(&golden["rle_nll"]["tolerance"]),
+            (exact - expected).abs() <= tolerance::f64_tolerance(expected),
             "{}: exact -log P {exact} vs {expected}",
             example["joint"]
         );
+        let moved = expected + tolerance::POWER_FACTOR * tolerance::f64_tolerance(expected);
+        assert!((exact - moved).abs() > tolerance::f64_tolerance(moved));
         // What the MLE evaluates: the same with the Laplace kink rounded
         // (`|r|` → `sqrt(r² + δ²) − δ`) and the flow read from its table.
         let rounded = exact

@@ -1,7 +1,11 @@
 //! The shipped pose compiler against the toolkit's golden vectors: its RealNVP flow
-//! (`*.flow.golden.json`, PyTorch float64) through the Rust density to 1e-5, and the
-//! ONNX model through this server's ONNX Runtime session pool against the PyTorch
-//! outputs (`*.golden.json`) to the file's tolerance.
+//! (`*.flow.golden.json`, PyTorch float64) through the Rust density to the float64
+//! reordering tolerance, and the ONNX model through this server's ONNX Runtime
+//! session pool against the PyTorch outputs (`*.golden.json`) to the float32 model
+//! tolerance, normwise per output tensor (`tests/tolerance`). Each comparison is
+//! also shown to fail when one golden value moves by 10× its tolerance.
+
+mod tolerance;
 
 use std::path::{Path, PathBuf};
 
@@ -53,23 +57,40 @@ fn read_json(path: &Path) -> Value {
     .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
+/// The first golden point whose `log G` the Rust flow does not reproduce.
+fn flow_mismatch(flow: &RealNvp, points: &[Value], expected: &[f64]) -> Option<String> {
+    let got: Vec<f64> = points
+        .iter()
+        .map(|p| {
+            flow.log_density(&Vector2::new(
+                p[0].as_f64().unwrap(),
+                p[1].as_f64().unwrap(),
+            ))
+        })
+        .collect();
+    tolerance::f64_mismatch(&got, expected)
+        .map(|(i, got, want)| format!("log G{}: {got} vs {want}", points[i]))
+}
+
 #[test]
 fn the_shipped_flow_matches_pytorch() {
     let model = shipped_compiler();
     let flow = RealNvp::from_file(&sibling(&model, ".flow.json")).expect("flow parses");
     let golden = read_json(&sibling(&model, ".flow.golden.json"));
-    let tolerance = golden["tolerance"].as_f64().unwrap_or(1e-5).max(1e-5);
     let points = golden["points"].as_array().expect("points");
-    let expected = golden["log_g"].as_array().expect("log_g");
+    let mut expected: Vec<f64> = golden["log_g"]
+        .as_array()
+        .expect("log_g")
+        .iter()
+        .map(|v| v.as_f64().expect("number"))
+        .collect();
     assert!(points.len() >= 10);
-    for (p, e) in points.iter().zip(expected) {
-        let y = Vector2::new(p[0].as_f64().unwrap(), p[1].as_f64().unwrap());
-        let (got, want) = (flow.log_density(&y), e.as_f64().unwrap());
-        assert!(
-            (got - want).abs() <= tolerance * want.abs().max(1.0),
-            "log G{y}: {got} vs {want}"
-        );
+    if let Some(message) = flow_mismatch(&flow, points, &expected) {
+        panic!("{message}");
     }
+    // Power: one value moved by 10× its tolerance is caught.
+    expected[3] += tolerance::POWER_FACTOR * tolerance::f64_tolerance(expected[3]);
+    assert!(flow_mismatch(&flow, points, &expected).is_some());
 }
 
 fn array_of(value: &Value) -> ArrayD<f32> {
@@ -98,7 +119,6 @@ fn array_of(value: &Value) -> ArrayD<f32> {
 fn the_shipped_onnx_model_matches_pytorch_through_the_session_pool() {
     let model = shipped_compiler();
     let golden = read_json(&sibling(&model, ".golden.json"));
-    let tolerance = golden["tolerance"].as_f64().unwrap_or(1e-4);
     let library = locate_ort_library(None).expect("scripts/setup-ort.sh has run");
     let environment = init_ort(&library).expect("ONNX Runtime");
     let registry = ModelRegistry::load_dir(
@@ -124,16 +144,27 @@ fn the_shipped_onnx_model_matches_pytorch_through_the_session_pool() {
         for name in ["mu", "sigma"] {
             let (got, want) = (&outputs[name], array_of(&case[name]));
             assert_eq!(got.shape(), want.shape(), "{} {name}", case["name"]);
-            let worst = got
-                .iter()
-                .zip(want.iter())
-                .map(|(a, b)| (a - b).abs() as f64)
-                .fold(0.0, f64::max);
+            let got: Vec<f64> = got.iter().map(|v| f64::from(*v)).collect();
+            let mut want: Vec<f64> = want.iter().map(|v| f64::from(*v)).collect();
+            let allowed = tolerance::f32_model_atol(tolerance::max_abs(&want));
+            let worst = tolerance::worst_difference(&got, &want);
             assert!(
-                worst <= tolerance,
-                "{} {name}: max difference {worst} > {tolerance}",
-                case["name"]
+                worst <= allowed,
+                "{} {name}: max difference {worst} > {allowed} (normwise {})",
+                case["name"],
+                tolerance::F32_MODEL_RTOL
             );
+            eprintln!(
+                "{} {name}: max difference {worst:.3e} ({:.3} of the tolerance)",
+                case["name"],
+                worst / allowed
+            );
+            // Power: the smallest output moved by 10× the tolerance is caught.
+            let smallest = (0..want.len())
+                .min_by(|&a, &b| want[a].abs().total_cmp(&want[b].abs()))
+                .expect("outputs");
+            want[smallest] += tolerance::POWER_FACTOR * allowed;
+            assert!(tolerance::worst_difference(&got, &want) > allowed);
         }
     }
 }

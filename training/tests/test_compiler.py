@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from upose3d_train import compiler as C
+from upose3d_train.tolerance import assert_f32_model_close
 
 CFG = C.TINY_CONFIG
 F = CFG.num_features
@@ -87,8 +88,9 @@ def test_masking_one_point_equals_removing_it(model, rng):
     with torch.no_grad():
         mu, sigma = model(points, mask)
         mu2, sigma2 = model(padded_points, padded_mask)
-    torch.testing.assert_close(mu, mu2, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(sigma, sigma2, atol=1e-5, rtol=1e-5)
+    # One more (masked) view changes the length, hence the order, of float32 reductions.
+    assert_f32_model_close(mu2, mu, "mu")
+    assert_f32_model_close(sigma2, sigma, "sigma")
 
 
 def test_a_valid_point_does_change_outputs(model, rng):

@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from upose3d_train import estimator2d as E, export as X, skeleton, train2d as T2
+from upose3d_train.tolerance import assert_f32_model_close
 
 torch.set_num_threads(1)
-PIXEL_TOLERANCE = 1e-3  # crop pixels, ONNX Runtime vs PyTorch
 
 
 @pytest.mark.parametrize("preset", ["hrnet-tiny", "cpn-tiny"])
@@ -59,8 +59,9 @@ def test_onnx_contract_and_parity(tmp_path):
     with torch.no_grad():
         mu_t, sigma_t = E.PixelOutputs(model)(torch.from_numpy(image))
     assert mu.shape == (3, cfg.num_joints, 2)
-    np.testing.assert_allclose(mu, mu_t.numpy(), atol=PIXEL_TOLERANCE, rtol=0)
-    np.testing.assert_allclose(sigma, sigma_t.numpy(), atol=PIXEL_TOLERANCE, rtol=0)
+    # ONNX Runtime vs PyTorch, both float32: F32_MODEL_RTOL of each tensor's scale (crop pixels).
+    assert_f32_model_close(mu, mu_t.numpy(), "mu (crop px)")
+    assert_f32_model_close(sigma, sigma_t.numpy(), "sigma (crop px)")
 
 
 # --------------------------------------------------------------------------- COCO crops

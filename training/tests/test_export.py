@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from upose3d_train import compiler as C, export as E, paths
+from upose3d_train.tolerance import F64_REORDER_ATOL, F64_REORDER_RTOL, assert_f32_model_close, f32_model_atol
 
 torch.set_num_threads(1)
 CFG = C.TINY_CONFIG
-PARITY_TOLERANCE = 1e-4
 NAME = "tiny-compiler"
 SHIPPED_ONNX = paths.REPO_ROOT / "models" / f"{E.DEFAULT_NAME}.onnx"
 
@@ -67,19 +67,25 @@ def test_onnxruntime_matches_pytorch(exported, batch, views):
     mu, sigma = session.run(None, {"points": case.points, "mask": case.mask})
     with torch.no_grad():
         mu_t, sigma_t = model(torch.from_numpy(case.points), torch.from_numpy(case.mask))
-    np.testing.assert_allclose(mu, mu_t.numpy(), atol=PARITY_TOLERANCE, rtol=0)
-    np.testing.assert_allclose(sigma, sigma_t.numpy(), atol=PARITY_TOLERANCE, rtol=0)
+    # Two float32 engines (ONNX Runtime's MLAS kernels vs PyTorch's): F32_MODEL_RTOL of each
+    # output tensor's scale (normwise: small mu / sigma carry the absolute error of the O(1)
+    # activations they come from). Measured <= 6e-7 of the scale.
+    assert_f32_model_close(mu, mu_t.numpy(), "mu")
+    assert_f32_model_close(sigma, sigma_t.numpy(), "sigma")
 
 
-def check_io_golden(onnx_path, golden_path):
-    golden = json.loads(golden_path.read_text())
+def check_io_golden(onnx_path, golden_path, golden=None):
+    golden = json.loads(golden_path.read_text()) if golden is None else golden
     assert golden["model"] == onnx_path.name and golden["cases"]
     session = E.ort_session(onnx_path)
     for case in golden["cases"]:
         feed = {"points": np.asarray(case["points"], np.float32), "mask": np.asarray(case["mask"], np.float32)}
         mu, sigma = session.run(None, feed)
-        np.testing.assert_allclose(mu, case["mu"], atol=golden["tolerance"], rtol=0)
-        np.testing.assert_allclose(sigma, case["sigma"], atol=golden["tolerance"], rtol=0)
+        # ONNX Runtime here vs the PyTorch float32 outputs written into the golden (on the
+        # machine that wrote it): float32 model tolerance, normwise per tensor (the golden's
+        # own "tolerance", 1e-4 absolute, is what the Rust tests allow).
+        assert_f32_model_close(mu, case["mu"], f"{case['name']} mu")
+        assert_f32_model_close(sigma, case["sigma"], f"{case['name']} sigma")
 
 
 def check_flow_files(flow_path, golden_path):
@@ -87,7 +93,10 @@ def check_flow_files(flow_path, golden_path):
     golden = json.loads(golden_path.read_text())
     assert flow["format"] == C.FLOW_FORMAT and flow["q"]["family"] == "laplace"
     assert len(flow["masks"]) == len(flow["layers"])
-    np.testing.assert_allclose(C.numpy_log_g(flow, np.asarray(golden["points"])), golden["log_g"], atol=golden["tolerance"])
+    # float64 NumPy vs the float64 PyTorch that wrote log_g: reordered-float64 tolerance (measured
+    # <= 1.6e-14 relative; the golden's "tolerance", 1e-5, is the Rust float32 reader's).
+    log_g = C.numpy_log_g(flow, np.asarray(golden["points"]))
+    np.testing.assert_allclose(log_g, golden["log_g"], rtol=F64_REORDER_RTOL, atol=F64_REORDER_ATOL)
 
 
 def test_golden_io_file(exported):
@@ -105,3 +114,27 @@ def test_shipped_model_files():
     base = SHIPPED_ONNX.with_suffix("")
     check_io_golden(SHIPPED_ONNX, base.with_name(base.name + ".golden.json"))
     check_flow_files(base.with_name(base.name + ".flow.json"), base.with_name(base.name + ".flow.golden.json"))
+
+
+@pytest.mark.parametrize("key", ["mu", "sigma"])
+def test_io_golden_check_catches_a_value_off_by_ten_tolerances(exported, key):
+    """The normwise float32 tolerance keeps the check's power: one output moved by 10x fails."""
+    _, out = exported
+    golden = json.loads((out / f"{NAME}.golden.json").read_text())
+    case = golden["cases"][-1]
+    flat = np.asarray(case[key])
+    index = np.unravel_index(np.argmin(np.abs(flat)), flat.shape)  # the smallest value: hardest to catch
+    flat[index] += 10.0 * f32_model_atol(case[key])
+    case[key] = flat.tolist()
+    with pytest.raises(AssertionError, match=key):
+        check_io_golden(out / f"{NAME}.onnx", None, golden)
+
+
+def test_flow_golden_check_catches_a_value_off_by_ten_tolerances(exported, tmp_path):
+    _, out = exported
+    golden = json.loads((out / f"{NAME}.flow.golden.json").read_text())
+    value = golden["log_g"][7]
+    golden["log_g"][7] = value + 10.0 * (F64_REORDER_ATOL + F64_REORDER_RTOL * abs(value))
+    (tmp_path / "bad.json").write_text(json.dumps(golden))
+    with pytest.raises(AssertionError):
+        check_flow_files(out / f"{NAME}.flow.json", tmp_path / "bad.json")

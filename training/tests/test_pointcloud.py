@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from upose3d_train import camera as C, golden, paths, pointcloud as P, synth
+from upose3d_train.tolerance import F64_REORDER_ATOL, F64_REORDER_RTOL, assert_nested_close, compare_nested, perturbed
 
 GOLDEN_PATH = paths.fixtures_dir() / "pointcloud_golden.json"
 GOLDEN_MAX_BYTES = 300 * 1024
@@ -156,7 +157,46 @@ def test_golden_file_is_current_and_small():
     assert GOLDEN_PATH.stat().st_size < GOLDEN_MAX_BYTES
     on_disk = json.loads(GOLDEN_PATH.read_text())
     fresh = json.loads(json.dumps(golden.golden_document()))
-    assert on_disk == fresh, "golden file is stale: rerun training/scripts/export_pointcloud_golden.py"
+    # "Current" = same structure, names, ints and masks exactly; float64 values within the
+    # reordered-float64 tolerance (1e-12 relative + 1e-12 absolute, upose3d_train.tolerance):
+    # another CPU's SIMD sin/cos/arctan and BLAS kernels change the last bits (measured
+    # <= 4e-14 with NumPy's AVX2 loops and OpenBLAS's Haswell kernel disabled), while any
+    # change to the rules or the cases moves values by far more.
+    result = compare_nested(fresh, on_disk, rtol=F64_REORDER_RTOL, atol=F64_REORDER_ATOL)
+    assert result.ok, "golden file is stale: rerun training/scripts/export_pointcloud_golden.py\n" + result.message()
+
+
+def _golden_leaf_paths(doc):
+    """A few float leaves of the golden: an input pixel, a camera translation (mm), an expected
+    point feature (normalised), a centre (pixels) and a scale."""
+    case = doc["cases"][2]  # four views, mm, rvec: the largest magnitudes
+    return [
+        ("cases", 2, "keypoints", 0, 0, 0, 0),
+        ("cases", 2, "cameras", 1, "t", 0),
+        ("cases", 0, "expected", "points", 0, 0, 1, 1, 0),
+        ("cases", 2, "expected", "centre", 0, 1),
+        ("cases", 2, "expected", "scale", len(case["expected"]["scale"]) - 1),
+    ]
+
+
+@pytest.mark.parametrize("leaf", range(5))
+def test_golden_comparison_catches_a_value_off_by_ten_tolerances(leaf):
+    """The tolerance keeps the test's power: one value moved by 10x its tolerance is stale."""
+    on_disk = json.loads(GOLDEN_PATH.read_text())
+    path = _golden_leaf_paths(on_disk)[leaf]
+    bad = perturbed(on_disk, path, 10.0, rtol=F64_REORDER_RTOL, atol=F64_REORDER_ATOL)
+    result = compare_nested(bad, on_disk, rtol=F64_REORDER_RTOL, atol=F64_REORDER_ATOL)
+    assert not result.ok and len(result.offences) == 1
+    assert result.offences[0].ratio == pytest.approx(10.0, rel=1e-3)
+    assert "".join(f"[{k}]" if isinstance(k, int) else f".{k}" for k in path) in result.offences[0].path
+    # ...and a flipped mask entry (an int-valued float 1.0 -> 0.0) or a renamed joint is too.
+    flipped = json.loads(GOLDEN_PATH.read_text())
+    mask = flipped["cases"][0]["expected"]["mask"][0][0][0]
+    mask[1] = 1.0 - mask[1]
+    assert not compare_nested(flipped, on_disk, rtol=F64_REORDER_RTOL, atol=F64_REORDER_ATOL).ok
+    renamed = json.loads(GOLDEN_PATH.read_text())
+    renamed["cases"][0]["joints"][0] = "head"
+    assert not compare_nested(renamed, on_disk, rtol=F64_REORDER_RTOL, atol=F64_REORDER_ATOL).ok
 
 
 def test_golden_cases_cover_the_rules():
@@ -177,5 +217,7 @@ def test_golden_cases_cover_the_rules():
     for case in doc["cases"]:
         decoded = golden.case_from_json(case)
         pc = P.build_point_clouds(decoded.cameras, decoded.keypoints, decoded.sigma)
-        assert np.allclose(pc.points, case["expected"]["points"], rtol=0, atol=1e-12)
+        # Same float64 pipeline on (possibly) another CPU: reordered-float64 tolerance; the mask
+        # is a set of decisions on exactly representable inputs and must match exactly.
+        assert_nested_close(pc.points, case["expected"]["points"], rtol=F64_REORDER_RTOL, atol=F64_REORDER_ATOL, what=case["name"])
         assert np.array_equal(pc.mask, case["expected"]["mask"])

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from upose3d_train import estimator2d as E, eval2d, export as X, paths, skeleton, train2d as T2
+from upose3d_train.tolerance import F64_REORDER_ATOL, F64_REORDER_RTOL, f32_model_atol
 
 torch.set_num_threads(1)
 FIXTURE_DIR = paths.REPO_ROOT / "tests" / "fixtures" / "rle"
@@ -326,23 +327,73 @@ def test_fixture_is_marked_untrained(golden):
     assert sum(p.stat().st_size for p in FIXTURE_DIR.iterdir() if p.is_file()) < 1_000_000
 
 
-def test_fixture_golden_reproduces_with_onnx_runtime(golden):
+def fixture_session(optimization: str):
+    """ONNX Runtime on the fixture: ``all`` = the default graph optimisations (fused Conv+BN,
+    NCHWc convolution kernels), ``none`` = the unfused graph (im2col + SGEMM): two different
+    float32 kernel paths on every machine, whatever its CPU."""
+    import onnxruntime as ort
+
+    if optimization == "all":
+        return X.ort_session(FIXTURE_DIR / "hrnet-rle-fixture.onnx")
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = options.inter_op_num_threads = 1
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    return ort.InferenceSession(str(FIXTURE_DIR / "hrnet-rle-fixture.onnx"), options, providers=["CPUExecutionProvider"])
+
+
+def check_fixture_case(session, golden, case):
+    """One golden case through the server's path: crop affine and uint8 crop exactly (a few
+    IEEE-exact float64 operations, then integer arithmetic), the network's mu / sigma in image
+    pixels within the float32 model tolerance of the PyTorch golden."""
     from PIL import Image
 
     size = tuple(golden["input_size"])
-    session = X.ort_session(FIXTURE_DIR / golden["model"])
+    with Image.open(FIXTURE_DIR / case["image"]) as img:
+        image = np.array(img.convert("RGB"))
+    affine = T2.box_crop_affine(case["bbox"], size)
+    # A handful of float64 multiplications / divisions of the box (no reduction): reordered-float64 tolerance.
+    np.testing.assert_allclose(affine[:, :2], case["image_from_crop"]["linear"], rtol=F64_REORDER_RTOL, atol=F64_REORDER_ATOL)
+    np.testing.assert_allclose(affine[:, 2], case["image_from_crop"]["offset"], rtol=F64_REORDER_RTOL, atol=F64_REORDER_ATOL)
+    crop = T2.warp_crop_u8(image, affine, size)
+    np.testing.assert_array_equal(crop.reshape(-1), case["crop_u8"], err_msg=case["name"])
+    mu, sigma = session.run(None, {"image": T2.normalize_crop(crop)[None]})
+    mu_img, sigma_img = T2.decode_to_image(mu[0].astype(float), sigma[0].astype(float), affine)
+    # float32 network (ONNX Runtime here vs PyTorch when the golden was written, each with the
+    # kernels its CPU selects): F32_MODEL_RTOL (1e-5) of the largest crop-pixel output, carried
+    # to image pixels by the crop scale (decode multiplies by |diag(linear)|, equal entries).
+    # Measured <= 1.0e-6 of that scale (AVX2 vs AVX-512, fused vs unfused graph). The golden's
+    # ``torch_ort_tolerance_px`` (1e-4 px absolute) was 1.6e-6 relative on a 65 px sigma: too tight.
+    for key, got in (("mu", mu_img), ("sigma", sigma_img)):
+        atol = fixture_tolerance_px(case, key, affine)
+        np.testing.assert_allclose(got, case[key], rtol=0, atol=atol, err_msg=f"{case['name']} {key} (image px, atol {atol:.3g})")
+
+
+def fixture_tolerance_px(case, key, affine) -> float:
+    """The absolute tolerance on ``case[key]`` (image px): F32_MODEL_RTOL of the largest
+    crop-pixel output of that tensor, times the crop scale."""
+    return f32_model_atol(case[f"crop_{key}"], scale=abs(affine[0, 0]))
+
+
+@pytest.mark.parametrize("optimization", ["all", "none"])
+def test_fixture_golden_reproduces_with_onnx_runtime(golden, optimization):
+    session = fixture_session(optimization)
     for case in golden["cases"]:
-        with Image.open(FIXTURE_DIR / case["image"]) as img:
-            image = np.array(img.convert("RGB"))
-        affine = T2.box_crop_affine(case["bbox"], size)
-        np.testing.assert_allclose(affine[:, :2], case["image_from_crop"]["linear"], atol=1e-12)
-        np.testing.assert_allclose(affine[:, 2], case["image_from_crop"]["offset"], atol=1e-9)
-        crop = T2.warp_crop_u8(image, affine, size)
-        np.testing.assert_array_equal(crop.reshape(-1), case["crop_u8"], err_msg=case["name"])
-        mu, sigma = session.run(None, {"image": T2.normalize_crop(crop)[None]})
-        mu_img, sigma_img = T2.decode_to_image(mu[0].astype(float), sigma[0].astype(float), affine)
-        np.testing.assert_allclose(mu_img, case["mu"], atol=golden["torch_ort_tolerance_px"], rtol=0)
-        np.testing.assert_allclose(sigma_img, case["sigma"], atol=golden["torch_ort_tolerance_px"], rtol=0)
+        check_fixture_case(session, golden, case)
+
+
+@pytest.mark.parametrize("key,index", [("mu", (5, 1)), ("sigma", (9, 0)), ("sigma", (16, 1))])
+def test_fixture_golden_check_catches_a_value_off_by_ten_tolerances(golden, key, index):
+    """The tolerance keeps the test's power: one output moved by 10x its tolerance fails."""
+    import copy
+
+    session = fixture_session("all")
+    for case in golden["cases"]:
+        bad = copy.deepcopy(case)
+        affine = T2.box_crop_affine(case["bbox"], tuple(golden["input_size"]))
+        tolerance = fixture_tolerance_px(case, key, affine)
+        bad[key][index[0]][index[1]] += 10.0 * tolerance
+        with pytest.raises(AssertionError, match=key):
+            check_fixture_case(session, golden, bad)
 
 
 def test_fixture_flow_golden_matches_the_flow_file(golden):
@@ -350,12 +401,14 @@ def test_fixture_flow_golden_matches_the_flow_file(golden):
 
     flow = json.loads((FIXTURE_DIR / golden["flow_file"]).read_text())
     log_g = C.numpy_log_g(flow, np.asarray(golden["flow"]["points"]))
-    np.testing.assert_allclose(log_g, golden["flow"]["log_g"], atol=1e-9)
+    # float64 NumPy vs the float64 PyTorch that wrote the golden: reordered-float64 tolerance
+    # (measured <= 1.6e-14 relative with NumPy's AVX2 loops and OpenBLAS's Haswell kernel off).
+    np.testing.assert_allclose(log_g, golden["flow"]["log_g"], rtol=F64_REORDER_RTOL, atol=F64_REORDER_ATOL)
     for ex in golden["rle_nll"]["examples"]:
         r = (np.asarray(ex["x"]) - ex["mu"]) / np.asarray(ex["sigma"])
         b = flow["q"]["scale"]
         nll = np.log(ex["sigma"]).sum() - C.numpy_log_g(flow, r) + (np.log(2 * b) + np.abs(r) / b).sum()
-        assert nll == pytest.approx(ex["neg_log_p"], abs=1e-9)
+        assert nll == pytest.approx(ex["neg_log_p"], rel=F64_REORDER_RTOL, abs=F64_REORDER_ATOL)
 
 
 def test_precise_batchnorm_uses_exact_training_batch_statistics(tiny_coco):
