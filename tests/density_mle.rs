@@ -1,6 +1,8 @@
 //! The RLE densities against independently computed values, and the MLE solve on
 //! exact synthetic rigs: robustness to a gross-outlier view and honest covariances.
 
+mod tolerance;
+
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -36,17 +38,29 @@ fn flow_log_density_matches_the_independent_numpy_values() {
     )
     .unwrap();
     let points = golden["points"].as_array().unwrap();
-    let expected = golden["log_g"].as_array().unwrap();
+    let mut expected: Vec<f64> = golden["log_g"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
     assert!(points.len() > 10);
-    for (point, expected) in points.iter().zip(expected) {
-        let y = Vector2::new(point[0].as_f64().unwrap(), point[1].as_f64().unwrap());
-        let got = flow.log_density(&y);
-        let expected = expected.as_f64().unwrap();
-        assert!(
-            (got - expected).abs() <= 1e-5 * expected.abs().max(1.0),
-            "{y}: {got} vs {expected}"
-        );
+    let got: Vec<f64> = points
+        .iter()
+        .map(|p| {
+            flow.log_density(&Vector2::new(
+                p[0].as_f64().unwrap(),
+                p[1].as_f64().unwrap(),
+            ))
+        })
+        .collect();
+    // NumPy float64 vs Rust float64: the float64 reordering tolerance.
+    if let Some((i, got, want)) = tolerance::f64_mismatch(&got, &expected) {
+        panic!("{}: {got} vs {want}", points[i]);
     }
+    // Power: one value moved by 10× its tolerance is caught.
+    expected[1] += tolerance::POWER_FACTOR * tolerance::f64_tolerance(expected[1]);
+    assert!(tolerance::f64_mismatch(&got, &expected).is_some());
 }
 
 #[test]
