@@ -1,9 +1,11 @@
 //! upose3d: multi-view 3D human pose estimation with honest uncertainty (UPose3D).
 //!
-//! The module layout follows the pipeline (see `docs/ARCHITECTURE.md`):
-//! `camera` (calibrated camera model) → `calib` (calibration import) →
-//! `triangulate` (point clouds, DLT, RANSAC) → `models` (ONNX model registry) →
-//! `api` (HTTP surface), with `telemetry` recording what every stage costs.
+//! The module layout follows the pipeline (see `docs/ARCHITECTURE.md`): the
+//! front ends (`api` for HTTP, `take` and `eval` for the CLI) call `pipeline`,
+//! which drives the stages (`estimator` for 2D, `compiler`, `triangulate` for
+//! 3D) over `camera` geometry and `density` models; `schema` is the data
+//! contract they share, `models` the ONNX model registry, `telemetry` what every
+//! stage costs.
 
 pub mod api;
 pub mod calib;
@@ -14,8 +16,10 @@ pub mod density;
 pub mod estimator;
 pub mod eval;
 pub mod models;
+pub mod pipeline;
 pub mod rigs;
 pub mod runtime;
+pub mod schema;
 pub mod server;
 pub mod take;
 pub mod telemetry;

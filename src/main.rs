@@ -5,13 +5,11 @@
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::{bail, Context};
 use clap::{Args, Parser, Subcommand};
 
-use upose3d::api::types::{Method, TriangulateOptions};
-use upose3d::api::{AppState, Limits, LoadedModels};
 use upose3d::calib::{self, CalibFormat};
 use upose3d::camera::cameras_from_specs;
 use upose3d::compiler::Compiler;
@@ -19,8 +17,9 @@ use upose3d::config::ServeConfig;
 use upose3d::estimator::{BlazePose, MirrorCheck, RleEstimator};
 use upose3d::eval::{plot, report, run_eval, BenchSet, EvalConfig, EvalMethod, EvalReport};
 use upose3d::models::{ModelRegistry, RegistryOptions};
-use upose3d::rigs::RigStore;
+use upose3d::pipeline::{Models, Pipeline};
 use upose3d::runtime::{init_ort, locate_ort_library};
+use upose3d::schema::{Method, TriangulateOptions};
 use upose3d::take::{self, FrameReader, FrameSource, TrcAxes};
 use upose3d::telemetry::init_logging;
 
@@ -190,8 +189,8 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     }
 
     let load_started = Instant::now();
-    let state = offline_state(&args.models, args.ort_lib.as_deref(), args.intra_threads)?;
-    let blazepose = state.blazepose().flatten().cloned().with_context(|| {
+    let pipeline = offline_pipeline(&args.models, args.ort_lib.as_deref(), args.intra_threads)?;
+    let blazepose = pipeline.blazepose().flatten().cloned().with_context(|| {
         format!(
             "{} has no BlazePose detector and landmark model",
             args.models.display()
@@ -260,7 +259,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         ..Default::default()
     };
     let output = take::solve_and_write(
-        &state,
+        &pipeline,
         &specs,
         &blazepose,
         frames_2d,
@@ -298,12 +297,12 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The server's state with every model of `models` loaded, for an offline command.
-fn offline_state(
+/// The pipeline with every model of `models` loaded, for an offline command.
+fn offline_pipeline(
     models: &std::path::Path,
     ort_lib: Option<&std::path::Path>,
     intra_threads: usize,
-) -> anyhow::Result<AppState> {
+) -> anyhow::Result<Pipeline> {
     let library = locate_ort_library(ort_lib)?;
     let environment = init_ort(&library)?;
     let registry = ModelRegistry::load_dir(
@@ -314,24 +313,11 @@ fn offline_state(
             pool_size: 1,
         },
     )?;
-    let compiler = Compiler::from_registry(&registry)?;
-    let blazepose = BlazePose::from_registry(&registry)?;
-    let rle = RleEstimator::all_from_registry(&registry)?;
-    let state = AppState::new(
-        Limits {
-            max_body_bytes: 0,
-            max_concurrent: 1,
-            request_timeout: Duration::from_secs(3600),
-        },
-        RigStore::open(&tempfile_dir()?)?,
-    );
-    state.set_models(LoadedModels {
-        registry,
-        compiler,
-        blazepose,
-        rle,
-    });
-    Ok(state)
+    Ok(Pipeline::with_models(Models {
+        compiler: Compiler::from_registry(&registry)?,
+        blazepose: BlazePose::from_registry(&registry)?,
+        rle: RleEstimator::all_from_registry(&registry)?,
+    }))
 }
 
 fn eval_methods(names: &[String]) -> anyhow::Result<Vec<EvalMethod>> {
@@ -359,7 +345,7 @@ async fn eval(args: EvalArgs) -> anyhow::Result<()> {
         plot::init_font(args.font.as_deref())?;
     }
     let load_average_start = report::load_average();
-    let state = offline_state(&args.models, args.ort_lib.as_deref(), args.intra_threads)?;
+    let pipeline = offline_pipeline(&args.models, args.ort_lib.as_deref(), args.intra_threads)?;
     let config = EvalConfig {
         main_set: args.set.clone(),
         methods,
@@ -385,7 +371,7 @@ async fn eval(args: EvalArgs) -> anyhow::Result<()> {
             started.elapsed().as_secs_f64()
         );
     };
-    let (main, scaling) = run_eval(&state, &config, &mut progress).await?;
+    let (main, scaling) = run_eval(&pipeline, &config, &mut progress).await?;
     let aniposelib = args
         .aniposelib
         .is_file()
@@ -444,13 +430,6 @@ fn git_head() -> Option<String> {
     out.status
         .success()
         .then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
-}
-
-/// A scratch folder for the (unused) rig store of an offline run.
-fn tempfile_dir() -> anyhow::Result<PathBuf> {
-    let dir = std::env::temp_dir().join(format!("upose3d-run-{}", std::process::id()));
-    std::fs::create_dir_all(&dir)?;
-    Ok(dir)
 }
 
 fn progress(done: usize, total: Option<usize>, seconds: f64) {

@@ -9,12 +9,10 @@ use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::{PoisonError, RwLock};
 
-use axum::http::StatusCode;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 use utoipa::ToSchema;
 
-use crate::api::error::ApiError;
 use crate::camera::{cameras_from_specs, CameraSpec};
 
 /// Longest rig id.
@@ -37,25 +35,6 @@ pub enum RigError {
     Full,
     #[error("rig storage failed at {path}: {message}")]
     Io { path: PathBuf, message: String },
-}
-
-impl RigError {
-    /// The HTTP error, naming `field` where the request is to blame.
-    pub fn into_api_error(self, field: &str) -> ApiError {
-        match &self {
-            RigError::InvalidId { .. } => ApiError::invalid(field, self.to_string()),
-            RigError::NotFound { .. } => ApiError::invalid(field, self.to_string()),
-            RigError::InvalidCameras { field, message } => {
-                ApiError::invalid(field.clone(), message.clone())
-            }
-            RigError::Full => ApiError::new(
-                StatusCode::INSUFFICIENT_STORAGE,
-                "rig_store_full",
-                self.to_string(),
-            ),
-            RigError::Io { .. } => ApiError::internal(self.to_string()),
-        }
-    }
 }
 
 /// A stored rig.

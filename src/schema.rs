@@ -1,5 +1,7 @@
-//! Wire types of the pose API (DESIGN.md "HTTP API"; `proto/upose3d.proto`
-//! carries the same schema).
+//! The data contract of DESIGN.md ("HTTP API"; `proto/upose3d.proto` carries the
+//! same schema): requests, options and per-frame results as they are written in
+//! JSON. Shared by the HTTP layer, the pipeline (which validates requests into its
+//! own types and answers `FrameOutput`s) and the offline tools' output files.
 
 use std::collections::BTreeMap;
 

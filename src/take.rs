@@ -2,7 +2,7 @@
 //! (decoded by an `ffmpeg` subprocess) or image sequences plus a calibration
 //! file in, 3D keypoints out as JSON and as a TRC marker file (OpenSim,
 //! Pose2Sim). The 2D stage tracks each camera frame to frame; the 3D stage is
-//! the server's own (`api::triangulate::solve_clip`), run once over the whole take.
+//! the server's own (`Pipeline::solve_clip`), run once over the whole take.
 
 use std::io::{BufReader, Read, Write};
 use std::path::{Path, PathBuf};
@@ -14,12 +14,10 @@ use image::RgbImage;
 use serde::Serialize;
 use thiserror::Error;
 
-use crate::api::poses::relabel_mirrored;
-use crate::api::triangulate::{rig_units, solve_clip, Clip};
-use crate::api::types::{FrameOutput, Method, TriangulateOptions};
-use crate::api::AppState;
 use crate::camera::{cameras_from_specs, Camera, CameraSpec};
 use crate::estimator::{BlazePose, Keypoint2d, MirrorCheck, Tracker, ViewPose};
+use crate::pipeline::{relabel_mirrored, rig_units, Clip, Pipeline, DEFAULT_KEYPOINT_SCORE};
+use crate::schema::{FrameOutput, Method, TriangulateOptions};
 use crate::triangulate::mle::{Solver3d, ViewKeypoints, DEFAULT_SIGMA_PX};
 
 /// Image files an image-sequence folder may hold.
@@ -27,7 +25,7 @@ const IMAGE_EXTENSIONS: [&str; 3] = ["jpg", "jpeg", "png"];
 /// Video files a take folder may hold.
 const VIDEO_EXTENSIONS: [&str; 5] = ["mp4", "avi", "mov", "mkv", "webm"];
 /// 2D keypoints below this score stay out of the 3D solve (as `/v1/poses`).
-pub const KEYPOINT_SCORE: f64 = crate::api::poses::DEFAULT_KEYPOINT_SCORE;
+pub const KEYPOINT_SCORE: f64 = DEFAULT_KEYPOINT_SCORE;
 
 #[derive(Debug, Error)]
 pub enum TakeError {
@@ -409,7 +407,7 @@ pub fn take_clip(
     solver: Solver3d,
 ) -> Result<Clip, TakeError> {
     let cameras = cameras_from_specs(specs).map_err(|e| TakeError::Solve(e.to_string()))?;
-    let units = rig_units(specs).map_err(|e| TakeError::Solve(e.message))?;
+    let units = rig_units(specs).map_err(|e| TakeError::Solve(e.to_string()))?;
     let frames = frames
         .iter()
         .map(|frame| {
@@ -442,7 +440,7 @@ pub fn take_clip(
 /// Solves the whole take and writes `<name>.json` and `<name>.trc` into `out_dir`.
 #[allow(clippy::too_many_arguments)]
 pub async fn solve_and_write(
-    state: &AppState,
+    pipeline: &Pipeline,
     specs: &[CameraSpec],
     blazepose: &BlazePose,
     frames_2d: Vec<Frame2d>,
@@ -455,7 +453,8 @@ pub async fn solve_and_write(
 ) -> Result<TakeOutput, TakeError> {
     let started = Instant::now();
     let clip = take_clip(specs, &blazepose.joints, &frames_2d, Solver3d::Newton)?;
-    let (clip, solved) = solve_clip(state, clip, options)
+    let (clip, solved) = pipeline
+        .solve_clip(clip, options)
         .await
         .map_err(|e| TakeError::Solve(e.to_string()))?;
     timing_s.insert("solve_3d".into(), started.elapsed().as_secs_f64());

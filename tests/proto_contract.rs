@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use serde_json::Value;
 use upose3d::api::error::ErrorBody;
-use upose3d::api::types::{PosesRequest, PosesResponse, TriangulateRequest, TriangulateResponse};
+use upose3d::schema::{PosesRequest, PosesResponse, TriangulateRequest, TriangulateResponse};
 
 fn repo_file(path: &str) -> String {
     let full = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(path);

@@ -2,7 +2,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use upose3d::api::poses::{decode_rgb, encoded_dimensions, MAX_IMAGE_PIXELS};
+use upose3d::pipeline::{decode_rgb, encoded_dimensions, MAX_IMAGE_PIXELS};
 
 fuzz_target!(|data: &[u8]| {
     if let Ok((w, h)) = encoded_dimensions(data) {

@@ -2,8 +2,9 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use upose3d::api::poses::{decode_rgb, encoded_dimensions, gather_images, ImageSource, MAX_IMAGE_PIXELS};
-use upose3d::api::types::PosesRequest;
+use upose3d::api::poses::gather_images;
+use upose3d::pipeline::{decode_rgb, encoded_dimensions, ImageSource, MAX_IMAGE_PIXELS};
+use upose3d::schema::PosesRequest;
 
 fuzz_target!(|data: &[u8]| {
     let Ok(request) = serde_json::from_slice::<PosesRequest>(data) else {

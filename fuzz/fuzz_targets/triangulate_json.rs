@@ -3,8 +3,8 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use upose3d::api::triangulate::{solve_without_compiler, validate};
-use upose3d::api::types::TriangulateRequest;
+use upose3d::pipeline::{solve_without_compiler, validate};
+use upose3d::schema::TriangulateRequest;
 
 /// Larger clips are valid but slow the fuzzer down without reaching new code.
 const MAX_KEYPOINTS: usize = 2_000;

@@ -12,6 +12,9 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use crate::pipeline::PipelineError;
+use crate::rigs::RigError;
+
 /// The error code of a response, left in its extensions for the metrics layer.
 #[derive(Debug, Clone, Copy)]
 pub struct ErrorCode(pub &'static str);
@@ -112,6 +115,44 @@ impl std::fmt::Display for ApiError {
 }
 
 impl std::error::Error for ApiError {}
+
+/// The status DESIGN.md gives each pipeline failure.
+impl From<PipelineError> for ApiError {
+    fn from(error: PipelineError) -> Self {
+        match error {
+            PipelineError::Invalid { field, message } => ApiError::invalid(field, message),
+            PipelineError::TooLarge { field, message } => {
+                let error = ApiError::payload_too_large(message);
+                match field {
+                    Some(field) => error.with_field(field),
+                    None => error,
+                }
+            }
+            PipelineError::NotReady => ApiError::not_ready(error.to_string()),
+            PipelineError::Internal { message } => ApiError::internal(message),
+        }
+    }
+}
+
+impl ApiError {
+    /// The HTTP error of a rig-store failure, naming `field` where the request is to blame.
+    pub fn from_rig(error: RigError, field: &str) -> Self {
+        match &error {
+            RigError::InvalidId { .. } | RigError::NotFound { .. } => {
+                ApiError::invalid(field, error.to_string())
+            }
+            RigError::InvalidCameras { field, message } => {
+                ApiError::invalid(field.clone(), message.clone())
+            }
+            RigError::Full => ApiError::new(
+                StatusCode::INSUFFICIENT_STORAGE,
+                "rig_store_full",
+                error.to_string(),
+            ),
+            RigError::Io { .. } => ApiError::internal(error.to_string()),
+        }
+    }
+}
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {

@@ -11,7 +11,6 @@ pub mod ops;
 pub mod poses;
 pub mod rigs;
 pub mod triangulate;
-pub mod types;
 
 use std::sync::{Arc, OnceLock};
 use std::time::Duration;
@@ -32,6 +31,7 @@ use tower_http::trace::TraceLayer;
 use crate::compiler::Compiler;
 use crate::estimator::{BlazePose, RleEstimator};
 use crate::models::ModelRegistry;
+use crate::pipeline::{Models, Pipeline};
 use crate::rigs::RigStore;
 use crate::telemetry::Telemetry;
 use auth::ApiKeys;
@@ -53,11 +53,10 @@ pub struct AppState {
     pub limits: Limits,
     pub telemetry: Telemetry,
     pub rigs: Arc<RigStore>,
+    /// The pose pipeline every work route calls.
+    pub pipeline: Pipeline,
     limiter: Arc<Semaphore>,
     registry: OnceLock<Arc<ModelRegistry>>,
-    compiler: OnceLock<Option<Arc<Compiler>>>,
-    blazepose: OnceLock<Option<Arc<BlazePose>>>,
-    rle: OnceLock<Vec<Arc<RleEstimator>>>,
     auth: Option<Auth>,
 }
 
@@ -85,11 +84,9 @@ impl AppState {
             limits,
             telemetry: Telemetry::default(),
             rigs: Arc::new(rigs),
+            pipeline: Pipeline::loading(),
             limiter,
             registry: OnceLock::new(),
-            compiler: OnceLock::new(),
-            blazepose: OnceLock::new(),
-            rle: OnceLock::new(),
             auth: None,
         }
     }
@@ -108,31 +105,15 @@ impl AppState {
         self.auth.as_ref().map(|a| a.keys.as_ref())
     }
 
-    /// Marks the service ready with its loaded models (once).
+    /// Marks the service ready with its loaded models (once): the pipeline gets
+    /// them first, readiness follows.
     pub fn set_models(&self, models: LoadedModels) {
-        let _ = self.compiler.set(models.compiler.map(Arc::new));
-        let _ = self.blazepose.set(models.blazepose.map(Arc::new));
-        let _ = self.rle.set(models.rle.into_iter().map(Arc::new).collect());
+        self.pipeline.set_models(Models {
+            compiler: models.compiler,
+            blazepose: models.blazepose,
+            rle: models.rle,
+        });
         let _ = self.registry.set(Arc::new(models.registry));
-    }
-
-    /// The BlazePose 2D stack: `None` while loading, `Some(None)` when not loaded.
-    pub fn blazepose(&self) -> Option<Option<&Arc<BlazePose>>> {
-        self.registry
-            .get()
-            .map(|_| self.blazepose.get().and_then(Option::as_ref))
-    }
-
-    /// The `rle` 2D estimators (none while loading).
-    pub fn rle_estimators(&self) -> &[Arc<RleEstimator>] {
-        self.rle.get().map_or(&[], Vec::as_slice)
-    }
-
-    /// The pose compiler: `None` while loading, `Some(None)` when no compiler is loaded.
-    pub fn compiler(&self) -> Option<Option<&Arc<Compiler>>> {
-        self.registry
-            .get()
-            .map(|_| self.compiler.get().and_then(Option::as_ref))
     }
 
     /// The models, once every one is loaded and warmed up; `None` while loading.

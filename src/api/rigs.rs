@@ -125,7 +125,7 @@ pub async fn put_rig(
         tokio::task::spawn_blocking(move || store.put(&id, stored).map(|created| (created, id)))
             .await
             .map_err(|e| ApiError::internal(e.to_string()))?;
-    let (created, id) = created.map_err(|e| e.into_api_error("id"))?;
+    let (created, id) = created.map_err(|e| ApiError::from_rig(e, "id"))?;
     let status = if created {
         StatusCode::CREATED
     } else {
@@ -171,6 +171,6 @@ pub async fn list_rigs(State(state): State<Arc<AppState>>) -> Json<RigList> {
 fn not_found(error: crate::rigs::RigError) -> ApiError {
     match error {
         crate::rigs::RigError::NotFound { .. } => ApiError::not_found(error.to_string()),
-        other => other.into_api_error("id"),
+        other => ApiError::from_rig(other, "id"),
     }
 }

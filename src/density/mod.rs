@@ -5,9 +5,12 @@
 //! positive semi-definite curvature (a Gauss-Newton / IRLS approximation of the
 //! Hessian) for the solver and the covariance.
 
+mod cache;
 mod flow;
 mod residual;
 mod table;
+
+pub use cache::{cache_path, cached_table, CacheOutcome, TABLE_CACHE_EXTENSION};
 
 pub use flow::{FlowLayer, Linear, RealNvp, FLOW_FORMAT};
 pub use residual::{
@@ -36,14 +39,35 @@ impl DensityError {
 }
 
 /// The density of a model's RLE residual: its RealNVP flow read from `flow_path`
-/// and tabulated, or the Laplace base alone for a model without a flow file.
+/// and tabulated (the table read from its cache beside the flow when current), or
+/// the Laplace base alone for a model without a flow file.
 pub fn rle_density(flow_path: Option<&std::path::Path>) -> Result<ResidualModel, DensityError> {
     match flow_path {
         Some(path) => {
-            let flow = RealNvp::from_file(path)?;
+            let bytes = std::fs::read(path).map_err(|e| DensityError::Read {
+                path: path.display().to_string(),
+                message: e.to_string(),
+            })?;
+            let text = std::str::from_utf8(&bytes).map_err(|e| DensityError::Read {
+                path: path.display().to_string(),
+                message: e.to_string(),
+            })?;
+            let flow = RealNvp::from_json(text)?;
+            let scale = flow.q_scale;
+            let cache = cache_path(path);
+            let (table, outcome) = cached_table(flow, &bytes, TableSpec::default(), &cache);
+            match &outcome {
+                CacheOutcome::Hit => {
+                    tracing::debug!(cache = %cache.display(), "flow table read from its cache")
+                }
+                CacheOutcome::Built { reason, stored } => tracing::info!(
+                    cache = %cache.display(), reason = %reason, stored = *stored,
+                    "flow table built from the flow"
+                ),
+            }
             Ok(ResidualModel::Rle {
-                scale: flow.q_scale,
-                flow: std::sync::Arc::new(FlowTable::new(flow, TableSpec::default())),
+                scale,
+                flow: std::sync::Arc::new(table),
             })
         }
         None => Ok(ResidualModel::Laplace {

@@ -89,6 +89,28 @@ impl FlowTable {
         }
     }
 
+    /// A table from samples taken earlier (the cache); `None` unless `values`
+    /// holds exactly the grid's samples.
+    pub fn from_values(flow: RealNvp, spec: TableSpec, values: Vec<f64>) -> Option<Self> {
+        let size = (2.0 * spec.half_width / spec.step).round() as usize + 1;
+        (values.len() == size * size).then_some(Self {
+            flow,
+            spec,
+            size,
+            values,
+        })
+    }
+
+    /// Samples per axis.
+    pub fn size(&self) -> usize {
+        self.size
+    }
+
+    /// `log G` at the grid's samples, row major.
+    pub fn values(&self) -> &[f64] {
+        &self.values
+    }
+
     pub fn flow(&self) -> &RealNvp {
         &self.flow
     }

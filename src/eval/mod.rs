@@ -23,7 +23,7 @@ pub use report::{EvalReport, SetReport};
 pub use run::{predict, EvalMethod, Predictions};
 pub use set::BenchSet;
 
-use crate::api::AppState;
+use crate::pipeline::Pipeline;
 
 /// Errors of the benchmark harness.
 #[derive(Debug, thiserror::Error)]
@@ -81,8 +81,8 @@ pub struct EvalConfig {
 pub const DEFAULT_ACCELERATION_SD_MM: f64 = 3.0;
 
 /// Frames per solve: the loaded compiler's window (1 without one).
-fn window_of(state: &AppState, methods: &[EvalMethod]) -> Result<usize, EvalError> {
-    match state.compiler().flatten() {
+fn window_of(pipeline: &Pipeline, methods: &[EvalMethod]) -> Result<usize, EvalError> {
+    match pipeline.compiler().flatten() {
         Some(compiler) => Ok(compiler.window.max(1)),
         None if methods
             .iter()
@@ -105,16 +105,16 @@ fn read_set(path: &Path, limit: Option<usize>) -> Result<BenchSet, EvalError> {
 
 /// Runs and scores `methods` on one set; `progress` hears each finished method.
 pub async fn evaluate_set(
-    state: &AppState,
+    pipeline: &Pipeline,
     set: &BenchSet,
     methods: &[EvalMethod],
     acceleration_sd_mm: f64,
     progress: &mut dyn FnMut(&BenchSet, EvalMethod, &Predictions),
 ) -> Result<SetReport, EvalError> {
-    let window = window_of(state, methods)?;
+    let window = window_of(pipeline, methods)?;
     let mut predictions = Vec::with_capacity(methods.len());
     for &method in methods {
-        let p = predict(state, set, method, window, acceleration_sd_mm).await?;
+        let p = predict(pipeline, set, method, window, acceleration_sd_mm).await?;
         progress(set, method, &p);
         predictions.push(p);
     }
@@ -123,13 +123,13 @@ pub async fn evaluate_set(
 
 /// The whole benchmark: the main set, then every scaling set (ascending view count).
 pub async fn run_eval(
-    state: &AppState,
+    pipeline: &Pipeline,
     config: &EvalConfig,
     progress: &mut dyn FnMut(&BenchSet, EvalMethod, &Predictions),
 ) -> Result<(SetReport, Vec<SetReport>), EvalError> {
     let main = read_set(&config.main_set, config.limit)?;
     let main_report = evaluate_set(
-        state,
+        pipeline,
         &main,
         &config.methods,
         config.acceleration_sd_mm,
@@ -142,7 +142,7 @@ pub async fn run_eval(
         let set = read_set(path, config.limit)?;
         scaling.push(
             evaluate_set(
-                state,
+                pipeline,
                 &set,
                 &config.scaling_methods,
                 config.acceleration_sd_mm,

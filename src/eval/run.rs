@@ -1,5 +1,5 @@
 //! Runs a method over every sample of a benchmark set through the server's own solve
-//! path (`api::triangulate::validate` + `solve_clip`), in process: the scored frame's
+//! path (`pipeline::validate` + `Pipeline::solve_clip`), in process: the scored frame's
 //! 3D points and covariances, and the solve time per frame.
 
 use std::time::Instant;
@@ -8,9 +8,8 @@ use serde::Serialize;
 
 use super::set::BenchSet;
 use super::EvalError;
-use crate::api::triangulate::{solve_clip, validate, Clip};
-use crate::api::types::Method;
-use crate::api::AppState;
+use crate::pipeline::{validate, Clip, Pipeline};
+use crate::schema::Method;
 use crate::triangulate::{self, ExclusionParams, TriangulationParams};
 
 /// A method of the benchmark: the four `/v1/triangulate` methods and Pose2Sim's
@@ -93,7 +92,7 @@ pub struct Predictions {
 /// scored frame (the temporal methods: the whole stored clip, with
 /// `acceleration_sd` in the set's units per frame²).
 pub async fn predict(
-    state: &AppState,
+    pipeline: &Pipeline,
     set: &BenchSet,
     method: EvalMethod,
     window: usize,
@@ -127,7 +126,8 @@ pub async fn predict(
         let started = Instant::now();
         let (points, covariance) = match method.served() {
             Some(_) => {
-                let (_, solved) = solve_clip(state, clip, &request.options)
+                let (_, solved) = pipeline
+                    .solve_clip(clip, &request.options)
                     .await
                     .map_err(|e| failed(e.to_string()))?;
                 let frame = solved

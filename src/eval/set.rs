@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 
 use super::EvalError;
-use crate::api::types::{FrameInput, Method, TriangulateOptions, TriangulateRequest};
 use crate::camera::CameraSpec;
+use crate::schema::{FrameInput, Method, TriangulateOptions, TriangulateRequest};
 
 /// The `format` of a benchmark file.
 pub const BENCH_FORMAT: &str = "upose3d-synthetic-bench-v1";

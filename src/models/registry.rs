@@ -8,6 +8,7 @@ use std::sync::Arc;
 use ndarray::ArrayD;
 use ort::environment::Environment;
 use ort::session::{builder::GraphOptimizationLevel, Session};
+use rayon::prelude::*;
 use serde::Serialize;
 use utoipa::ToSchema;
 
@@ -68,9 +69,16 @@ impl ModelRegistry {
         dir: &Path,
         options: &RegistryOptions,
     ) -> Result<Self, ModelError> {
+        let files = model_files(dir)?;
+        // Models (and each model's sessions) are built in parallel: session creation
+        // (graph optimization) is most of the start-up time. Errors and logs keep file order.
+        let loaded: Vec<Result<LoadedModel, ModelError>> = files
+            .par_iter()
+            .map(|path| load_model(env, path, options))
+            .collect();
         let mut models = BTreeMap::new();
-        for path in model_files(dir)? {
-            let model = load_model(env, &path, options)?;
+        for model in loaded {
+            let model = model?;
             tracing::info!(
                 model = %model.name,
                 kind = ?model.metadata.kind,
@@ -158,6 +166,7 @@ fn load_model(
 ) -> Result<LoadedModel, ModelError> {
     let name = model_name(path);
     let sessions = (0..options.pool_size.max(1))
+        .into_par_iter()
         .map(|_| build_session(env, &name, path, options.intra_threads))
         .collect::<Result<Vec<_>, _>>()?;
     let first = &sessions[0];

@@ -1,0 +1,128 @@
+//! The pipeline: everything between a request and its 3D answer that does not
+//! depend on how the request arrived. Two entries, one solve:
+//!
+//! - 2D in (`/v1/triangulate`, `upose3d eval`): [`validate`] → [`Clip`] →
+//!   [`Pipeline::solve_clip`];
+//! - images in (`/v1/poses`, `upose3d run`): [`PosesInput`] →
+//!   [`Pipeline::estimate_poses`] (plan → image checks → 2D stage → mirror check →
+//!   clip) → the same [`Pipeline::solve_clip`].
+//!
+//! The stages it drives live in their own modules (`estimator`, `compiler`,
+//! `triangulate`); the HTTP layer (`api`) and the CLI translate their inputs into
+//! these types, call in, and map [`PipelineError`] and [`StageTimes`] to their
+//! own outputs (status codes, metrics, files).
+
+mod clip;
+mod error;
+mod images;
+mod output;
+mod poses;
+mod solve;
+mod stage2d;
+
+use std::collections::BTreeMap;
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+pub use clip::{
+    missing_view, rig_cameras, rig_units, solver_3d, validate, validate_joints, Clip, MAX_CAMERAS,
+    MAX_FRAMES, MAX_JOINTS, MAX_KEYPOINTS, UNKNOWN_UNITS,
+};
+pub use error::PipelineError;
+pub use images::{
+    decode_rgb, encoded_dimensions, ImageSource, PosesInput, ViewImageInput, MAX_IMAGE_PIXELS,
+    MAX_REQUEST_PIXELS, MAX_VIEW_IMAGES, SIZE_TOLERANCE,
+};
+pub use output::null_frames;
+pub use poses::DEFAULT_KEYPOINT_SCORE;
+pub use solve::{solve_without_compiler, Solved, DEFAULT_MAX_SIGMA_3D_MM, MAX_TEMPORAL_FRAMES};
+pub use stage2d::{relabel_mirrored, Stack2d, PERSON_BOX_GROWTH};
+
+use crate::compiler::Compiler;
+use crate::estimator::{BlazePose, RleEstimator};
+
+/// The models the stages run, handed over once they are loaded and warmed up.
+#[derive(Default)]
+pub struct Models {
+    pub compiler: Option<Compiler>,
+    pub blazepose: Option<BlazePose>,
+    /// Every `rle` 2D estimator, chosen per request by `options.estimator`.
+    pub rle: Vec<RleEstimator>,
+}
+
+struct LoadedStages {
+    compiler: Option<Arc<Compiler>>,
+    blazepose: Option<Arc<BlazePose>>,
+    rle: Vec<Arc<RleEstimator>>,
+}
+
+/// The pipeline and the models of its stages. Methods without a model (`dlt`,
+/// `ransac`, `mle`) run while the models are still loading.
+#[derive(Default)]
+pub struct Pipeline {
+    stages: OnceLock<LoadedStages>,
+}
+
+impl Pipeline {
+    /// A pipeline whose models are still loading ([`Pipeline::set_models`]).
+    pub fn loading() -> Self {
+        Self::default()
+    }
+
+    /// A pipeline with its models loaded (offline tools).
+    pub fn with_models(models: Models) -> Self {
+        let pipeline = Self::loading();
+        pipeline.set_models(models);
+        pipeline
+    }
+
+    /// Hands over the loaded models (once; later calls are ignored).
+    pub fn set_models(&self, models: Models) {
+        let _ = self.stages.set(LoadedStages {
+            compiler: models.compiler.map(Arc::new),
+            blazepose: models.blazepose.map(Arc::new),
+            rle: models.rle.into_iter().map(Arc::new).collect(),
+        });
+    }
+
+    /// The pose compiler: `None` while loading, `Some(None)` when none is loaded.
+    pub fn compiler(&self) -> Option<Option<&Arc<Compiler>>> {
+        self.stages.get().map(|s| s.compiler.as_ref())
+    }
+
+    /// The BlazePose 2D stack: `None` while loading, `Some(None)` when not loaded.
+    pub fn blazepose(&self) -> Option<Option<&Arc<BlazePose>>> {
+        self.stages.get().map(|s| s.blazepose.as_ref())
+    }
+
+    /// The `rle` 2D estimators (none while loading).
+    pub fn rle_estimators(&self) -> &[Arc<RleEstimator>] {
+        self.stages.get().map_or(&[], |s| s.rle.as_slice())
+    }
+}
+
+/// How long each stage of one request took, in the order they ran.
+#[derive(Debug, Clone, Default)]
+pub struct StageTimes(Vec<(&'static str, Duration)>);
+
+impl StageTimes {
+    pub fn push(&mut self, stage: &'static str, elapsed: Duration) {
+        self.0.push((stage, elapsed));
+    }
+
+    pub fn extend(&mut self, other: StageTimes) {
+        self.0.extend(other.0);
+    }
+
+    pub fn iter(&self) -> impl Iterator<Item = (&'static str, Duration)> + '_ {
+        self.0.iter().copied()
+    }
+
+    /// Milliseconds per stage, as the responses' `timing_ms` (a stage that ran
+    /// twice keeps its last time).
+    pub fn to_ms(&self) -> BTreeMap<String, f64> {
+        self.iter()
+            .map(|(stage, elapsed)| (stage.to_string(), elapsed.as_secs_f64() * 1e3))
+            .collect()
+    }
+}
