@@ -100,6 +100,12 @@ class CorruptionConfig:
     bad_view_probability: float = 0.12  # per sample (needs >= 3 views)
     bad_view_shift_m: tuple[float, float] = (0.7, 2.0)
     bad_view_rotation_deg: tuple[float, float] = (2.0, 6.0)
+    # Per-part overrides of ``JOINT_NOISE_FACTOR`` as (part, factor) pairs; () = the constants.
+    joint_noise_factor: tuple[tuple[str, float], ...] = ()
+    # (group, weight) pairs over ``ALL_SWAP_GROUPS``; () = uniform over ``SWAP_GROUPS``.
+    swap_group_weights: tuple[tuple[str, float], ...] = ()
+    # Per-part multipliers of the outlier rate as (part, factor) pairs; () = 1 everywhere.
+    outlier_joint_factor: tuple[tuple[str, float], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -146,8 +152,8 @@ DEFAULT_NOISE_FACTOR = 1.0
 _FACE = {"nose", "eye_inner", "eye", "eye_outer", "ear"}
 
 
-def joint_noise_factor(name: str) -> float:
-    """Relative noise level of a joint (``JOINT_NOISE_FACTOR`` by body part, else the default)."""
+def joint_part(name: str) -> str:
+    """The ``JOINT_NOISE_FACTOR`` body part of a joint name (its base name if none)."""
     base = name
     for side in skeleton.SIDES:
         base = base.removeprefix(side + "_").removesuffix("_" + side)
@@ -165,7 +171,54 @@ def joint_noise_factor(name: str) -> float:
         part = "head"
     else:
         part = base
-    return JOINT_NOISE_FACTOR.get(part, DEFAULT_NOISE_FACTOR)
+    return part
+
+
+def joint_noise_factor(name: str, overrides=()) -> float:
+    """Relative noise level of a joint: ``overrides`` ((part, factor) pairs or a dict), else
+    ``JOINT_NOISE_FACTOR`` by body part, else the default."""
+    part = joint_part(name)
+    factor = dict(overrides).get(part)
+    return float(factor) if factor is not None else JOINT_NOISE_FACTOR.get(part, DEFAULT_NOISE_FACTOR)
+
+
+def corruption_config(overrides: dict | None = None, joint_noise_factor: dict | None = None, base: CorruptionConfig | None = None) -> CorruptionConfig:
+    """``base`` (default ``CorruptionConfig()``) with field ``overrides`` (JSON-style: lists
+    become tuples) and per-part noise factor overrides; empty = ``base`` itself.
+
+    Raises ``ValueError`` for an unknown field or body part.
+    """
+    base = CorruptionConfig() if base is None else base
+    overrides = dict(overrides or {})
+    fields = {f.name: f for f in dataclasses.fields(CorruptionConfig)}
+    unknown = sorted(set(overrides) - set(fields))
+    if unknown:
+        raise ValueError(f"unknown corruption override(s) {unknown}; CorruptionConfig fields: {sorted(fields)}")
+    parts = dict(overrides.pop("joint_noise_factor", None) or {})
+    parts.update(joint_noise_factor or {})
+    bad_parts = sorted(set(parts) - set(JOINT_NOISE_FACTOR))
+    if bad_parts:
+        raise ValueError(f"unknown joint_noise_factor part(s) {bad_parts}; parts: {sorted(JOINT_NOISE_FACTOR)}")
+    for key, known in (("swap_group_weights", ALL_SWAP_GROUPS), ("outlier_joint_factor", JOINT_NOISE_FACTOR)):
+        if key in overrides:
+            pairs = dict(overrides[key])
+            bad = sorted(set(pairs) - set(known))
+            if bad:
+                raise ValueError(f"unknown {key} name(s) {bad}; known: {sorted(known)}")
+            overrides[key] = tuple((str(k), float(v)) for k, v in pairs.items())
+    values = {}
+    for key, value in overrides.items():
+        default = getattr(base, key)
+        if isinstance(default, tuple):
+            value = tuple(value)
+        elif isinstance(default, float) and isinstance(value, (int, float)) and not isinstance(value, bool):
+            value = float(value)
+        values[key] = value
+    if parts:
+        merged = dict(base.joint_noise_factor)
+        merged.update({k: float(v) for k, v in parts.items()})
+        values["joint_noise_factor"] = tuple(sorted(merged.items()))
+    return dataclasses.replace(base, **values) if values else base
 
 
 #: Limb groups for left/right swaps (base names; both sides are swapped together).
@@ -176,6 +229,15 @@ SWAP_GROUPS = {
     "lower_legs": ("knee", "ankle", "heel", "foot_index"),
     "body": None,  # every sided joint
 }
+#: Single-pair swap groups (drawn only when ``CorruptionConfig.swap_group_weights`` names them):
+#: a real detector's commonest swap is one pair (ankles most of all on Human3.6M).
+EXTRA_SWAP_GROUPS = {
+    "wrists": ("wrist", "pinky", "index", "thumb"),
+    "hips": ("hip",),
+    "knees": ("knee",),
+    "ankles": ("ankle", "heel", "foot_index"),
+}
+ALL_SWAP_GROUPS = {**SWAP_GROUPS, **EXTRA_SWAP_GROUPS}
 
 
 # --------------------------------------------------------------------------- sampling helpers
@@ -360,7 +422,7 @@ def _base_noise(rng, truth, front, box, names, cfg: CorruptionConfig) -> _Observ
     n_frames, n_views, n_joints, _ = truth.shape
     level = log_uniform(rng, *cfg.noise_frac)
     view_gain = np.exp(rng.normal(0.0, cfg.view_noise_log_sd, n_views))
-    joint_gain = np.array([joint_noise_factor(n) for n in names])
+    joint_gain = np.array([joint_noise_factor(n, cfg.joint_noise_factor) for n in names])
     true_sigma = level * box[None, :, None, None] * view_gain[None, :, None, None] * joint_gain[None, None, :, None]
     true_sigma = true_sigma * np.exp(rng.normal(0.0, cfg.anisotropy_log_sd, (1, n_views, n_joints, 2)))
     true_sigma = np.broadcast_to(true_sigma, truth.shape)
@@ -404,7 +466,7 @@ def _occlusions(rng, obs: _Observed, truth, box, cfg: CorruptionConfig) -> None:
 def swap_permutation(names, group: str) -> np.ndarray:
     """Joint permutation that swaps left and right for one ``SWAP_GROUPS`` group."""
     mirror = skeleton.mirror_permutation(names)
-    bases = SWAP_GROUPS[group]
+    bases = ALL_SWAP_GROUPS[group]
     perm = np.arange(len(names))
     for k, name in enumerate(names):
         if mirror[k] == k:
@@ -421,7 +483,13 @@ def _swaps(rng, obs: _Observed, names, cfg: CorruptionConfig) -> None:
     for v in range(n_views):
         if rng.random() >= cfg.swap_probability:
             continue
-        perm = swap_permutation(names, groups[int(rng.integers(len(groups)))])
+        if cfg.swap_group_weights:
+            options, weights = zip(*cfg.swap_group_weights)
+            weights = np.asarray(weights, dtype=float)
+            group = options[int(rng.choice(len(options), p=weights / weights.sum()))]
+        else:
+            group = groups[int(rng.integers(len(groups)))]
+        perm = swap_permutation(names, group)
         changed = perm != np.arange(len(names))
         span = _random_span(rng, n_frames)
         for arr in (obs.keypoints, obs.sigma, obs.present, obs.labels, obs.source_joint):
@@ -429,8 +497,11 @@ def _swaps(rng, obs: _Observed, names, cfg: CorruptionConfig) -> None:
         obs.labels[span, v, changed] |= _bits(Corruption.SWAPPED | Corruption.SIGMA_BLIND)
 
 
-def _outliers(rng, obs: _Observed, truth, box, cameras, cfg: CorruptionConfig) -> None:
+def _outliers(rng, obs: _Observed, truth, box, cameras, cfg: CorruptionConfig, names=()) -> None:
     rate = rng.uniform(*cfg.outlier_rate)
+    if cfg.outlier_joint_factor:
+        factors = dict(cfg.outlier_joint_factor)
+        rate = rate * np.array([factors.get(joint_part(n), 1.0) for n in names])
     hit = obs.present & (rng.random(obs.present.shape) < rate)
     if not hit.any():
         return
@@ -562,7 +633,7 @@ def corrupt(
     obs.labels[obs.present & outside] |= _bits(Corruption.TRUNCATED)
     obs.present &= ~outside
     _occlusions(rng, obs, content, box, cfg)
-    _outliers(rng, obs, content, box, cameras, cfg)
+    _outliers(rng, obs, content, box, cameras, cfg, names)
     bad = _bad_view(rng, obs, joints3d, cameras, cfg)
     return cameras, truth, obs, bad
 

@@ -84,6 +84,17 @@ class DataConfig:
     pool_samples: int = 1024
     val_samples: int = 200
     val_seed: int = 20240917
+    # Overrides of ``synth.CorruptionConfig`` fields (JSON values; lists become tuples) and
+    # of ``synth.JOINT_NOISE_FACTOR`` by body part; empty = the synth defaults exactly.
+    # E.g. ``configs/corruption-h36m-sh.json`` (fitted to Human3.6M detections).
+    corruption: dict = field(default_factory=dict)
+    joint_noise_factor: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.corruption_config()  # unknown keys fail at load time, not in a data worker
+
+    def corruption_config(self) -> synth.CorruptionConfig:
+        return synth.corruption_config(self.corruption, self.joint_noise_factor)
 
 
 @dataclass(frozen=True)
@@ -152,14 +163,30 @@ PRESETS: dict[str, TrainConfig] = {
 }  # fmt: skip
 
 
+def _config_json(spec: str) -> dict:
+    path = Path(spec)
+    if not path.is_file() and (CONFIGS_DIR / spec).is_file():
+        path = CONFIGS_DIR / spec
+    return json.loads(path.read_text())
+
+
 def load_config(spec: str) -> TrainConfig:
     """A preset name, or a JSON file (a full or partial ``TrainConfig``)."""
     if spec in PRESETS:
         return PRESETS[spec]
-    path = Path(spec)
-    if not path.is_file() and (CONFIGS_DIR / spec).is_file():
-        path = CONFIGS_DIR / spec
-    return TrainConfig.from_dict(json.loads(path.read_text()))
+    return TrainConfig.from_dict(_config_json(spec))
+
+
+def merge_config(cfg: TrainConfig, overlay: dict) -> TrainConfig:
+    """``cfg`` with a partial ``TrainConfig`` dict merged in (nested dicts key by key;
+    ``data.corruption`` / ``data.joint_noise_factor`` too, so overlays stack)."""
+
+    def merge(base, extra):
+        if isinstance(base, dict) and isinstance(extra, dict):
+            return {**base, **{k: merge(base.get(k), v) for k, v in extra.items()}}
+        return extra
+
+    return TrainConfig.from_dict(merge(cfg.to_dict(), overlay))
 
 
 # --------------------------------------------------------------------------- windows and batches
@@ -216,7 +243,7 @@ def collate(windows: list[Window]) -> dict[str, torch.Tensor]:
 
 
 def synth_config(cfg: TrainConfig) -> synth.SynthConfig:
-    return synth.SynthConfig(window=cfg.model.window, joints=cfg.model.joint_names)
+    return synth.SynthConfig(window=cfg.model.window, joints=cfg.model.joint_names, corruption=cfg.data.corruption_config())
 
 
 class BatchStream(torch.utils.data.IterableDataset):
@@ -548,6 +575,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--config", default="shipped", help="preset (" + ", ".join(PRESETS) + ") or a JSON file")
     parser.add_argument("--run-dir", type=Path, help="run folder (default training/runs/<name>)")
     parser.add_argument("--resume", action="store_true", help="continue from <run-dir>/checkpoint.pt and its config.json")
+    parser.add_argument(
+        "--overlay", action="append", default=[], metavar="JSON",
+        help="partial config merged over --config (repeatable), e.g. configs/corruption-h36m-sh.json",
+    )
     parser.add_argument("--threads", type=int, help="torch threads (overrides the config)")
     parser.add_argument("--workers", type=int, help="data worker processes (overrides the config)")
     parser.add_argument("--steps", type=int, help="total steps (overrides the config)")
@@ -558,6 +589,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     args = parse_args(argv)
     cfg = load_config(args.config)
+    for overlay in args.overlay:
+        cfg = merge_config(cfg, _config_json(overlay))
     if args.resume:
         if args.run_dir is None:
             raise SystemExit("--resume needs --run-dir")
