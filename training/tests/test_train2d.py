@@ -324,7 +324,10 @@ def test_fixture_is_marked_untrained(golden):
     assert meta["kind"] == "estimator2d" and meta["family"] == "rle" and meta["flow"] == golden["flow_file"]
     assert json.loads(meta["joint_names"]) == list(skeleton.COCO_17) == golden["joint_names"]
     assert json.loads(meta["input_size"]) == golden["input_size"]
-    assert sum(p.stat().st_size for p in FIXTURE_DIR.iterdir() if p.is_file()) < 1_000_000
+    # The committed files only: the server's flow table cache (`*.flow.table`, git-ignored,
+    # rebuilt when missing) may sit beside the flow once the Rust tests have run.
+    committed = [p for p in FIXTURE_DIR.iterdir() if p.is_file() and p.suffix != ".table"]
+    assert sum(p.stat().st_size for p in committed) < 1_000_000
 
 
 def fixture_session(optimization: str):
