@@ -34,6 +34,16 @@ pub const DISCOUNT_RESIDUAL: f64 = 4.0;
 const NEWTON_DAMPING: f64 = 1e-6;
 /// Backtracking halvings per Newton step.
 const NEWTON_BACKTRACKS: usize = 20;
+/// An answer needs at least this many views that the solution does not discount:
+/// with one view left, the other views' evidence has been thrown away and the depth
+/// along its ray is unconstrained, however small the covariance comes out.
+pub const MIN_CREDIBLE_VIEWS: usize = 2;
+/// A solution further than this from both starts (the DLT and the RANSAC point of the
+/// image keypoints), in millimetres (scaled to the rig's units) ...
+pub const FAR_JUMP_MM: f64 = 1000.0;
+/// ... and further than this many of its own largest standard deviations (or with
+/// no covariance), is not credible: it is answered null, never as a confident point.
+pub const FAR_JUMP_SIGMAS: f64 = 10.0;
 
 /// Which projection a density is evaluated at.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -71,6 +81,8 @@ pub struct MleParams {
     pub tolerance: f64,
     pub max_iterations: u64,
     pub solver: Solver3d,
+    /// [`FAR_JUMP_MM`] in the rig's units.
+    pub far_jump: f64,
 }
 
 impl MleParams {
@@ -84,6 +96,7 @@ impl MleParams {
         };
         Self {
             tolerance: DEFAULT_TOLERANCE_MM * per_mm,
+            far_jump: FAR_JUMP_MM * per_mm,
             ..Self::default()
         }
     }
@@ -95,6 +108,7 @@ impl Default for MleParams {
             tolerance: DEFAULT_TOLERANCE_MM,
             max_iterations: DEFAULT_MAX_ITERATIONS,
             solver: Solver3d::Newton,
+            far_jump: FAR_JUMP_MM,
         }
     }
 }
@@ -569,6 +583,42 @@ fn distinct_views(terms: &[MleObservation]) -> usize {
 /// the DLT start would find the same optimum, so it is skipped.
 const RESTART_MIN_DISTANCE_FRACTION: f64 = 1e-6;
 
+/// Whether at least [`MIN_CREDIBLE_VIEWS`] of the `views` that gave terms are not
+/// discounted by the solution.
+pub fn enough_views(estimate: &MleEstimate, views: usize) -> bool {
+    views.saturating_sub(estimate.views_discounted.len()) >= MIN_CREDIBLE_VIEWS
+}
+
+/// Whether a solution `jump` away from its start is explained by its own
+/// uncertainty: within `far_jump`, or within [`FAR_JUMP_SIGMAS`] standard deviations.
+fn explained_jump(estimate: &MleEstimate, jump: f64, far_jump: f64) -> bool {
+    if jump <= far_jump {
+        return true;
+    }
+    estimate.covariance.as_ref().is_some_and(|c| {
+        let sd = c.symmetric_eigen().eigenvalues.max().max(0.0).sqrt();
+        jump <= FAR_JUMP_SIGMAS * sd
+    })
+}
+
+/// The credibility test of an MLE answer (issue 16): enough undiscounted views, and
+/// no unexplained jump of metres from the DLT start — or, when there is one, from
+/// the RANSAC point of the image keypoints (computed only when the DLT start is far).
+fn credible(
+    estimate: &MleEstimate,
+    views: usize,
+    init: &Vector3<f64>,
+    robust: impl FnOnce() -> Option<Vector3<f64>>,
+    far_jump: f64,
+) -> bool {
+    if !enough_views(estimate, views) {
+        return false;
+    }
+    let point = estimate.estimate.point_in_world;
+    explained_jump(estimate, (point - init).norm(), far_jump)
+        || robust().is_some_and(|start| explained_jump(estimate, (point - start).norm(), far_jump))
+}
+
 /// The RANSAC point of a joint's image observations (at least three views), the
 /// second start of the MLE.
 fn robust_start(
@@ -597,7 +647,9 @@ fn robust_start(
 /// solution discounts a view as an outlier (a gross outlier can pull the DLT start
 /// into the wrong basin), it is solved again from the RANSAC point of the image
 /// keypoints and the more likely of the two is kept. `None` where a joint has
-/// evidence from fewer than `min_views` views, or no estimate.
+/// evidence from fewer than `min_views` views, no estimate, or no credible one:
+/// fewer than two views left undiscounted, or metres from both starts with a
+/// covariance that does not explain it (never a confident far-away point).
 pub fn mle_clip(
     cameras: &[Camera],
     frames: &[Vec<ViewKeypoints>],
@@ -623,26 +675,30 @@ pub fn mle_clip(
             super::triangulate_dlt(cameras, observations, &super::DltParams::default()).ok()
         };
         let init = dlt(&image_init).or_else(|| dlt(&compiler_init))?;
+        let views = distinct_views(&terms);
+        let robust = || robust_start(cameras, &image_init, t, joint);
         let first = solve_joint(cameras, &terms, init, params).ok();
         if first
             .as_ref()
             .is_some_and(|e| e.views_discounted.is_empty())
         {
-            return first;
+            return first.filter(|e| credible(e, views, &init, robust, params.far_jump));
         }
-        let restarted = robust_start(cameras, &image_init, t, joint)
+        let start = robust();
+        let restarted = start
             .filter(|start| {
                 (start - init).norm() > RESTART_MIN_DISTANCE_FRACTION * start.norm().max(1.0)
             })
             .and_then(|start| solve_joint(cameras, &terms, start, params).ok());
-        match (first, restarted) {
+        let chosen = match (first, restarted) {
             (Some(a), Some(b)) => Some(if b.negative_log_likelihood < a.negative_log_likelihood {
                 b
             } else {
                 a
             }),
             (a, b) => a.or(b),
-        }
+        };
+        chosen.filter(|e| credible(e, views, &init, || start, params.far_jump))
     };
     let flat: Vec<Option<MleEstimate>> = (0..frames.len() * joints)
         .into_par_iter()

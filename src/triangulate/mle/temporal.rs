@@ -130,7 +130,7 @@ pub fn refine_trajectories(
     {
         return;
     }
-    let refined: Vec<Vec<(usize, MleEstimate)>> = (0..joints)
+    let refined: Vec<Vec<(usize, MleEstimate, usize)>> = (0..joints)
         .into_par_iter()
         .map(|joint| {
             let column: Vec<Option<&MleEstimate>> =
@@ -139,8 +139,12 @@ pub fn refine_trajectories(
         })
         .collect();
     for (joint, frames) in refined.into_iter().enumerate() {
-        for (t, estimate) in frames {
-            estimates[t][joint] = Some(estimate);
+        for (t, estimate, views) in frames {
+            // A trajectory point that leaves fewer than two views undiscounted is not
+            // credible (`mle_clip`): the frame keeps its per-frame answer.
+            if super::enough_views(&estimate, views) {
+                estimates[t][joint] = Some(estimate);
+            }
         }
     }
 }
@@ -154,7 +158,7 @@ fn refine_joint(
     column: &[Option<&MleEstimate>],
     joint: usize,
     params: &TemporalParams,
-) -> Vec<(usize, MleEstimate)> {
+) -> Vec<(usize, MleEstimate, usize)> {
     let (Some(first), Some(last)) = (
         column.iter().position(Option::is_some),
         column.iter().rposition(Option::is_some),
@@ -243,7 +247,7 @@ fn refine_joint(
                 converged,
                 negative_log_likelihood: value,
             };
-            (t, estimate)
+            (t, estimate, super::distinct_views(observations))
         })
         .collect()
 }
