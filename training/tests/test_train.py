@@ -88,3 +88,34 @@ def test_short_run_checkpoints_and_resumes(tmp_path):
     assert val and all(np.isfinite(r["val_loss"]) and np.isfinite(r["val_2d_px"]) for r in val)
     model, loaded_cfg, _ = TR.model_from_checkpoint(run / TR.CHECKPOINT_NAME)
     assert isinstance(model, C.PoseCompiler) and loaded_cfg.model == cfg.model
+
+
+@requires_mocap
+def test_sigterm_saves_a_checkpoint_and_the_run_resumes(tmp_path, monkeypatch):
+    """The end of a sitting: SIGTERM finishes the step, saves the checkpoint, logs
+    `stopped`; the next sitting resumes from that step."""
+    import os
+    import signal
+
+    tiny = TR.PRESETS["tiny"]
+    cfg = dataclasses.replace(tiny, threads=1, data=dataclasses.replace(tiny.data, val_samples=2, reuse=2, pool_samples=8))
+    run = tmp_path / "run"
+    real_step = TR.train_step
+    calls = []
+
+    def step_then_sigterm(*args, **kwargs):
+        loss = real_step(*args, **kwargs)
+        calls.append(1)
+        if len(calls) == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return loss
+
+    monkeypatch.setattr(TR, "train_step", step_then_sigterm)
+    TR.train(cfg, run)
+    records = [json.loads(line) for line in (run / TR.LOG_NAME).read_text().splitlines()]
+    assert records[-1]["event"] == "stopped" and records[-1]["step"] == 2
+    assert TR.load_checkpoint(run / TR.CHECKPOINT_NAME)["step"] == 2
+    monkeypatch.setattr(TR, "train_step", real_step)
+    TR.train(cfg, run, resume=True)
+    records = [json.loads(line) for line in (run / TR.LOG_NAME).read_text().splitlines()]
+    assert records[-1]["event"] == "done" and records[-1]["step"] == 4

@@ -38,7 +38,9 @@ import dataclasses
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -514,7 +516,11 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
     window_loss, window_steps, window_time, window_data = 0.0, 0, 0.0, 0.0
     last_val: dict = {}
     done = step >= cfg.optim.steps
-    while not done:
+    # SIGTERM (the end of a sitting): finish the step, save the checkpoint, stop; resumable.
+    stop_requested: list[bool] = []
+    in_main_thread = threading.current_thread() is threading.main_thread()  # signal handlers live there
+    previous_handler = signal.signal(signal.SIGTERM, lambda *_: stop_requested.append(True)) if in_main_thread else None
+    while not done and not stop_requested:
         t0 = time.perf_counter()
         batch = next(batches)
         t1 = time.perf_counter()
@@ -544,6 +550,12 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
         if time.monotonic() - last_save >= 60.0 * cfg.checkpoint_minutes or done:
             save_checkpoint(checkpoint, model, optimizer, step, cfg, best, elapsed)
             last_save = time.monotonic()
+    if in_main_thread:
+        signal.signal(signal.SIGTERM, previous_handler)
+    if stop_requested and not done:
+        save_checkpoint(checkpoint, model, optimizer, step, cfg, best, elapsed)
+        log.write({"event": "stopped", "step": step, "reason": "SIGTERM", "elapsed_min": elapsed / 60.0, "time": time.time()})
+        return last_val
     log.write({"event": "done", "step": step, "best": best, "elapsed_min": elapsed / 60.0, "time": time.time()})
     return last_val
 
