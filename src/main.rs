@@ -92,6 +92,13 @@ struct EvalArgs {
     /// Write the JSON and the headline only, no PNG charts.
     #[arg(long)]
     no_charts: bool,
+    /// Override the loaded compiler's fusion temperature (its `<model>.fusion.json`):
+    /// every compiler sigma times this in the MLE. For fitting that file.
+    #[arg(long)]
+    compiler_sigma_scale: Option<f64>,
+    /// Override the loaded compiler's factor on the fused (`upose3d`) covariance.
+    #[arg(long)]
+    compiler_covariance_scale: Option<f64>,
     #[arg(long, default_value = "models")]
     models: PathBuf,
     #[arg(long, env = "UPOSE3D_ORT_LIB")]
@@ -189,7 +196,12 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     }
 
     let load_started = Instant::now();
-    let pipeline = offline_pipeline(&args.models, args.ort_lib.as_deref(), args.intra_threads)?;
+    let pipeline = offline_pipeline(
+        &args.models,
+        args.ort_lib.as_deref(),
+        args.intra_threads,
+        (None, None),
+    )?;
     let blazepose = pipeline.blazepose().flatten().cloned().with_context(|| {
         format!(
             "{} has no BlazePose detector and landmark model",
@@ -302,6 +314,7 @@ fn offline_pipeline(
     models: &std::path::Path,
     ort_lib: Option<&std::path::Path>,
     intra_threads: usize,
+    (sigma_scale, covariance_scale): (Option<f64>, Option<f64>),
 ) -> anyhow::Result<Pipeline> {
     let library = locate_ort_library(ort_lib)?;
     let environment = init_ort(&library)?;
@@ -313,8 +326,14 @@ fn offline_pipeline(
             pool_size: 1,
         },
     )?;
+    let mut compiler = Compiler::from_registry(&registry)?;
+    if let Some(compiler) = compiler.as_mut() {
+        compiler.fusion.sigma_scale = sigma_scale.unwrap_or(compiler.fusion.sigma_scale);
+        compiler.fusion.covariance_scale =
+            covariance_scale.unwrap_or(compiler.fusion.covariance_scale);
+    }
     Ok(Pipeline::with_models(Models {
-        compiler: Compiler::from_registry(&registry)?,
+        compiler,
         blazepose: BlazePose::from_registry(&registry)?,
         rle: RleEstimator::all_from_registry(&registry)?,
     }))
@@ -345,7 +364,21 @@ async fn eval(args: EvalArgs) -> anyhow::Result<()> {
         plot::init_font(args.font.as_deref())?;
     }
     let load_average_start = report::load_average();
-    let pipeline = offline_pipeline(&args.models, args.ort_lib.as_deref(), args.intra_threads)?;
+    for scale in [args.compiler_sigma_scale, args.compiler_covariance_scale]
+        .into_iter()
+        .flatten()
+    {
+        anyhow::ensure!(
+            scale.is_finite() && scale > 0.0,
+            "--compiler-sigma-scale and --compiler-covariance-scale take positive numbers"
+        );
+    }
+    let pipeline = offline_pipeline(
+        &args.models,
+        args.ort_lib.as_deref(),
+        args.intra_threads,
+        (args.compiler_sigma_scale, args.compiler_covariance_scale),
+    )?;
     let config = EvalConfig {
         main_set: args.set.clone(),
         methods,

@@ -2,9 +2,14 @@
 //! frame's window (`triangulate::build_point_clouds`), runs the compiler ONNX model
 //! through its session pool, and maps the refined keypoints `mu′` and uncertainties
 //! `sigma′` back to undistorted pixels of each reference view. It also owns the
-//! compiler's RLE flow (tabulated once at load) that the MLE's compiler branch uses.
+//! compiler's RLE flow (tabulated once at load) that the MLE's compiler branch uses,
+//! and the model's fusion calibration (`fusion`).
+
+mod fusion;
 
 use std::sync::Arc;
+
+pub use fusion::{fusion_path, Fusion, FusionCalibration, FUSION_FORMAT, FUSION_SUFFIX};
 
 use ndarray::{Array4, Array5, ArrayD, Axis};
 use thiserror::Error;
@@ -38,6 +43,9 @@ pub struct Compiler {
     /// The compiler branch's density: RLE with the model's flow, or its Laplace base
     /// alone for a model without a flow.
     pub density: ResidualModel,
+    /// The fusion calibration (`<model>.fusion.json`, else none): the temperature of
+    /// its sigmas in the MLE and the factor on the fused covariance.
+    pub fusion: Fusion,
 }
 
 /// `[frame][view][request joint]`: `(mu′, sigma′)` in undistorted pixels of the view.
@@ -81,10 +89,12 @@ impl Compiler {
                     source,
                 }
             })?;
+        let fusion = fusion::calibration(&model.path).map_err(fail)?;
         Ok(Self {
             window: *window,
             joints: model.metadata.joint_names.clone(),
             density,
+            fusion,
             model,
         })
     }

@@ -17,7 +17,10 @@ use crate::triangulate::mle::{
 };
 use crate::triangulate::{self, RansacParams, TriangulationParams};
 
-/// Default `max_sigma_3d` for `upose3d`, in millimetres (scaled to the rig's units).
+/// Default `max_sigma_3d` for `upose3d`, in millimetres (scaled to the rig's units),
+/// on the MLE's own covariance: the test runs on the calibrated covariance against
+/// this times the square root of the compiler's `covariance_scale`, so a default
+/// request keeps the same joints whatever the calibration.
 pub const DEFAULT_MAX_SIGMA_3D_MM: f64 = 150.0;
 /// Most Newton iterations of a trajectory refinement.
 const TEMPORAL_MAX_ITERATIONS: usize = 30;
@@ -103,12 +106,17 @@ impl Pipeline {
             let compiler = refined.as_ref().map(|(c, r)| CompilerBranch {
                 keypoints: r,
                 model: &c.density,
+                sigma_scale: c.fusion.sigma_scale,
             });
+            let covariance_scale = refined
+                .as_ref()
+                .map_or(1.0, |(c, _)| c.fusion.covariance_scale);
             let frames = run_solver(
                 &clip,
                 &solve,
                 min_views,
                 compiler.as_ref(),
+                covariance_scale,
                 temporal.as_ref(),
             );
             (clip, refined.map(|(_, r)| r), frames)
@@ -143,7 +151,7 @@ pub fn solve_without_compiler(
     }
     let min_views = options.min_views.unwrap_or(triangulate::MIN_VIEWS);
     let temporal = temporal_for(options, &clip.units, clip.frames.len())?;
-    run_solver(clip, &solve, min_views, None, temporal.as_ref())
+    run_solver(clip, &solve, min_views, None, 1.0, temporal.as_ref())
 }
 
 /// The trajectory refinement `options.acceleration_sd` asks for (`mle`, `upose3d`).
@@ -214,12 +222,15 @@ fn mle_estimates(
     estimates
 }
 
-/// Runs the solver over the clip and formats every frame.
+/// Runs the solver over the clip and formats every frame; `upose3d`'s fused
+/// covariances are multiplied by `covariance_scale` (the compiler's calibration)
+/// before its `max_sigma_3d` test.
 fn run_solver(
     clip: &Clip,
     solve: &Solve,
     min_views: usize,
     compiler: Option<&CompilerBranch<'_>>,
+    covariance_scale: f64,
     temporal: Option<&TemporalParams>,
 ) -> Result<Vec<FrameOutput>, PipelineError> {
     match solve {
@@ -255,14 +266,22 @@ fn run_solver(
                 .unwrap_or(ResidualModel::StudentT {
                     dof: DEFAULT_STUDENT_DOF,
                 });
-            let limit = max_sigma_3d.unwrap_or(DEFAULT_MAX_SIGMA_3D_MM / mm_per_unit(&clip.units));
+            let limit = max_sigma_3d.unwrap_or(
+                DEFAULT_MAX_SIGMA_3D_MM * covariance_scale.sqrt() / mm_per_unit(&clip.units),
+            );
             let estimates = mle_estimates(clip, &image, compiler, min_views, temporal);
             Ok(estimates
                 .into_iter()
                 .map(|frame| {
                     let confident: Vec<Option<MleEstimate>> = frame
                         .into_iter()
-                        .map(|e| e.filter(|e| within_sigma(e, limit)))
+                        .map(|e| {
+                            e.map(|mut e| {
+                                e.covariance = e.covariance.map(|c| c * covariance_scale);
+                                e
+                            })
+                            .filter(|e| within_sigma(e, limit))
+                        })
                         .collect();
                     mle_frame_output(&clip.cameras, &confident)
                 })

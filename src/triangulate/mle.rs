@@ -505,13 +505,32 @@ pub type CompilerKeypoint = Option<([f64; 2], [f64; 2])>;
 pub struct CompilerBranch<'a> {
     pub keypoints: &'a [Vec<Vec<CompilerKeypoint>>],
     pub model: &'a ResidualModel,
+    /// The fusion temperature: every compiler sigma is multiplied by this before its
+    /// density enters the likelihood. The compiler's keypoints are made from the same
+    /// image keypoints the image branch uses, so the two branches are not independent
+    /// evidence; a scale above 1 keeps their sum from being overconfident (fitted per
+    /// model, `<model>.fusion.json`).
+    pub sigma_scale: f64,
+}
+
+/// One frame of the compiler branch as `joint_terms` takes it: keypoints per view
+/// and joint, their density, the fusion sigma scale.
+type FrameBranch<'a> = (&'a [Vec<CompilerKeypoint>], &'a ResidualModel, f64);
+
+impl CompilerBranch<'_> {
+    /// Frame `t` of the branch.
+    fn frame(&self, t: usize) -> Option<FrameBranch<'_>> {
+        self.keypoints
+            .get(t)
+            .map(|k| (k.as_slice(), self.model, self.sigma_scale))
+    }
 }
 
 /// The likelihood terms and DLT observations of one joint in one frame.
 fn joint_terms(
     cameras: &[Camera],
     frame: &[ViewKeypoints],
-    compiler: Option<(&[Vec<CompilerKeypoint>], &ResidualModel)>,
+    compiler: Option<FrameBranch<'_>>,
     joint: usize,
     model: &ResidualModel,
 ) -> (
@@ -541,14 +560,15 @@ fn joint_terms(
                 }
             }
         }
-        let Some((refined, compiler_model)) = compiler else {
+        let Some((refined, compiler_model, sigma_scale)) = compiler else {
             continue;
         };
         let Some(Some((mu, sigma))) = refined.get(view).and_then(|v| v.get(joint)) else {
             continue;
         };
         let (mu, sigma) = (Vector2::from(*mu), Vector2::from(*sigma));
-        let Some(density) = KeypointDensity::new(mu, sigma, compiler_model.clone()) else {
+        let Some(density) = KeypointDensity::new(mu, sigma * sigma_scale, compiler_model.clone())
+        else {
             continue;
         };
         if let (Some(weight), Ok(raw)) = (
@@ -665,7 +685,7 @@ pub fn mle_clip(
         .map_or(0, |v| v.keypoints.len())
         .max(1);
     let solve = |t: usize, joint: usize| -> Option<MleEstimate> {
-        let branch = compiler.and_then(|c| c.keypoints.get(t).map(|k| (k.as_slice(), c.model)));
+        let branch = compiler.and_then(|c| c.frame(t));
         let (terms, image_init, compiler_init) =
             joint_terms(cameras, &frames[t], branch, joint, model);
         if distinct_views(&terms) < min_views.max(super::MIN_VIEWS) {

@@ -175,7 +175,7 @@ fn refine_joint(
             if column[t].is_none() {
                 return Vec::new();
             }
-            let branch = compiler.and_then(|c| c.keypoints.get(t).map(|k| (k.as_slice(), c.model)));
+            let branch = compiler.and_then(|c| c.frame(t));
             joint_terms(cameras, &frames[t], branch, joint, model).0
         })
         .collect();
