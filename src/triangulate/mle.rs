@@ -729,3 +729,92 @@ pub fn mle_clip(
         .take(frames.len())
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An estimate at `point` with an isotropic covariance of standard deviation `sd`
+    /// (none when `sd` is `None`) and the given discounted views.
+    fn estimate(point: Vector3<f64>, sd: Option<f64>, discounted: Vec<usize>) -> MleEstimate {
+        MleEstimate {
+            estimate: JointEstimate {
+                point_in_world: point,
+                reprojection_error_px: Vec::new(),
+                views_used: vec![0, 1, 2, 3],
+                mean_reprojection_error_px: 1.0,
+            },
+            covariance: sd.map(|sd| Matrix3::identity() * sd * sd),
+            views_discounted: discounted,
+            iterations: 1,
+            converged: true,
+            negative_log_likelihood: 0.0,
+        }
+    }
+
+    #[test]
+    fn an_answer_needs_two_views_left_undiscounted() {
+        let point = Vector3::new(0.0, 0.0, 3000.0);
+        assert!(enough_views(&estimate(point, Some(5.0), vec![0, 1]), 4));
+        assert!(!enough_views(&estimate(point, Some(5.0), vec![0, 1, 3]), 4));
+        assert!(!enough_views(&estimate(point, Some(5.0), vec![]), 1));
+    }
+
+    #[test]
+    fn a_far_jump_is_credible_only_when_its_covariance_explains_it() {
+        let start = Vector3::zeros();
+        let far = Vector3::new(0.0, 0.0, 2.0 * FAR_JUMP_MM);
+        let near = Vector3::new(0.0, 0.0, 0.5 * FAR_JUMP_MM);
+        let none = || None;
+        // Within the jump limit: credible whatever the covariance.
+        assert!(credible(
+            &estimate(near, Some(1.0), vec![]),
+            4,
+            &start,
+            none,
+            FAR_JUMP_MM
+        ));
+        // Metres away with a few millimetres of uncertainty: not credible.
+        assert!(!credible(
+            &estimate(far, Some(2.0), vec![]),
+            4,
+            &start,
+            none,
+            FAR_JUMP_MM
+        ));
+        // Metres away without a covariance: not credible either.
+        assert!(!credible(
+            &estimate(far, None, vec![]),
+            4,
+            &start,
+            none,
+            FAR_JUMP_MM
+        ));
+        // Metres away but within FAR_JUMP_SIGMAS of its own uncertainty: credible.
+        let sd = 2.0 * FAR_JUMP_MM / FAR_JUMP_SIGMAS;
+        assert!(credible(
+            &estimate(far, Some(sd * 1.01), vec![]),
+            4,
+            &start,
+            none,
+            FAR_JUMP_MM
+        ));
+        // Far from the DLT start but near the RANSAC point: credible.
+        let robust = || Some(far + Vector3::new(10.0, 0.0, 0.0));
+        assert!(credible(
+            &estimate(far, Some(2.0), vec![]),
+            4,
+            &start,
+            robust,
+            FAR_JUMP_MM
+        ));
+        // Near the start but on one view: not credible.
+        assert!(!credible(
+            &estimate(near, Some(1.0), vec![1, 2, 3]),
+            4,
+            &start,
+            none,
+            FAR_JUMP_MM
+        ));
+    }
+}
