@@ -12,9 +12,8 @@ use clap::{Args, Parser, Subcommand};
 
 use upose3d::calib::{self, CalibFormat};
 use upose3d::camera::cameras_from_specs;
-use upose3d::compiler::Compiler;
 use upose3d::config::ServeConfig;
-use upose3d::estimator::{BlazePose, MirrorCheck, RleEstimator};
+use upose3d::estimator::MirrorCheck;
 use upose3d::eval::{plot, report, run_eval, BenchSet, EvalConfig, EvalMethod, EvalReport};
 use upose3d::models::{ModelRegistry, RegistryOptions};
 use upose3d::pipeline::{Models, Pipeline};
@@ -326,17 +325,13 @@ fn offline_pipeline(
             pool_size: 1,
         },
     )?;
-    let mut compiler = Compiler::from_registry(&registry)?;
-    if let Some(compiler) = compiler.as_mut() {
+    let mut models = Models::from_registry(&registry)?;
+    if let Some(compiler) = models.compiler.as_mut() {
         compiler.fusion.sigma_scale = sigma_scale.unwrap_or(compiler.fusion.sigma_scale);
         compiler.fusion.covariance_scale =
             covariance_scale.unwrap_or(compiler.fusion.covariance_scale);
     }
-    Ok(Pipeline::with_models(Models {
-        compiler,
-        blazepose: BlazePose::from_registry(&registry)?,
-        rle: RleEstimator::all_from_registry(&registry)?,
-    }))
+    Ok(Pipeline::with_models(models))
 }
 
 fn eval_methods(names: &[String]) -> anyhow::Result<Vec<EvalMethod>> {

@@ -12,10 +12,9 @@ use tokio::sync::{oneshot, Notify};
 
 use crate::api::auth::{ApiKeys, AuthError};
 use crate::api::{self, AppState, Limits, LoadedModels};
-use crate::compiler::{Compiler, CompilerError};
 use crate::config::ServeConfig;
-use crate::estimator::{BlazePose, EstimatorError, RleEstimator};
 use crate::models::{ModelError, ModelRegistry, RegistryOptions};
+use crate::pipeline::{Models, StageLoadError};
 use crate::rigs::{RigError, RigStore};
 use crate::runtime::{init_ort, locate_ort_library, RuntimeError};
 
@@ -29,10 +28,9 @@ pub enum ServerError {
     Bind { addr: SocketAddr, message: String },
     #[error("cannot open the rig store: {0}")]
     Rigs(#[from] RigError),
-    #[error("pose compiler: {0}")]
-    Compiler(#[from] CompilerError),
-    #[error("2D estimator: {0}")]
-    Estimator(#[from] EstimatorError),
+    /// The compiler or a 2D estimator (its message names which).
+    #[error(transparent)]
+    Stages(#[from] StageLoadError),
     #[error("authentication: {0}")]
     Auth(#[from] AuthError),
     #[error("model loading failed: {0}")]
@@ -125,15 +123,8 @@ fn spawn_model_loader(
     tokio::spawn(async move {
         let loaded = tokio::task::spawn_blocking(move || {
             let registry = ModelRegistry::load_dirs(&environment, &dirs, &options)?;
-            let compiler = Compiler::from_registry(&registry)?;
-            let blazepose = BlazePose::from_registry(&registry)?;
-            let rle = RleEstimator::all_from_registry(&registry)?;
-            Ok::<_, ServerError>(LoadedModels {
-                registry,
-                compiler,
-                blazepose,
-                rle,
-            })
+            let models = Models::from_registry(&registry)?;
+            Ok::<_, ServerError>(LoadedModels { registry, models })
         })
         .await;
         match loaded {
@@ -142,10 +133,11 @@ fn spawn_model_loader(
                     models = models.registry.len(),
                     "all models loaded and warmed up; ready"
                 );
-                if let Some(compiler) = &models.compiler {
+                let stages = &models.models;
+                if let Some(compiler) = &stages.compiler {
                     tracing::info!(model = %compiler.model.name, window = compiler.window, "pose compiler ready");
                 }
-                if let Some(bp) = &models.blazepose {
+                if let Some(bp) = &stages.blazepose {
                     tracing::info!(
                         detector = %bp.detector.name,
                         landmark = %bp.landmark.name,
@@ -153,7 +145,7 @@ fn spawn_model_loader(
                         "BlazePose 2D estimator ready"
                     );
                 }
-                for rle in &models.rle {
+                for rle in &stages.rle {
                     tracing::info!(estimator = %rle.model.name, joints = rle.joints.len(), "rle 2D estimator ready (options.estimator)");
                 }
                 state.set_models(models);

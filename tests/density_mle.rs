@@ -37,30 +37,9 @@ fn flow_log_density_matches_the_independent_numpy_values() {
         &std::fs::read_to_string(fixture("flow/fixture.flow.golden.json")).unwrap(),
     )
     .unwrap();
-    let points = golden["points"].as_array().unwrap();
-    let mut expected: Vec<f64> = golden["log_g"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_f64().unwrap())
-        .collect();
-    assert!(points.len() > 10);
-    let got: Vec<f64> = points
-        .iter()
-        .map(|p| {
-            flow.log_density(&Vector2::new(
-                p[0].as_f64().unwrap(),
-                p[1].as_f64().unwrap(),
-            ))
-        })
-        .collect();
-    // NumPy float64 vs Rust float64: the float64 reordering tolerance.
-    if let Some((i, got, want)) = tolerance::f64_mismatch(&got, &expected) {
-        panic!("{}: {got} vs {want}", points[i]);
-    }
-    // Power: one value moved by 10× its tolerance is caught.
-    expected[1] += tolerance::POWER_FACTOR * tolerance::f64_tolerance(expected[1]);
-    assert!(tolerance::f64_mismatch(&got, &expected).is_some());
+    assert!(golden["points"].as_array().unwrap().len() > 10);
+    // NumPy float64 vs Rust float64: the float64 reordering tolerance, with the power check.
+    tolerance::check_flow_golden(&flow, &golden, 1);
 }
 
 #[test]

@@ -153,22 +153,7 @@ fn the_flow_and_the_rle_likelihood_match_the_toolkit() {
     let golden = golden();
     let flow =
         RealNvp::from_file(&dir().join(golden["flow_file"].as_str().unwrap())).expect("flow");
-    let points = pairs(&golden["flow"]["points"]);
-    let got: Vec<f64> = points
-        .iter()
-        .map(|p| flow.log_density(&Vector2::new(p[0], p[1])))
-        .collect();
-    let mut expected: Vec<f64> = golden["flow"]["log_g"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(f64_of)
-        .collect();
-    if let Some((i, got, want)) = tolerance::f64_mismatch(&got, &expected) {
-        panic!("log G{:?}: {got} vs {want}", points[i]);
-    }
-    expected[0] += tolerance::POWER_FACTOR * tolerance::f64_tolerance(expected[0]);
-    assert!(tolerance::f64_mismatch(&got, &expected).is_some());
+    tolerance::check_flow_golden(&flow, &golden["flow"], 0);
 
     let model =
         upose3d::density::rle_density(Some(&dir().join(golden["flow_file"].as_str().unwrap())))

@@ -9,7 +9,6 @@ mod tolerance;
 
 use std::path::{Path, PathBuf};
 
-use nalgebra::Vector2;
 use ndarray::{ArrayD, IxDyn};
 use serde_json::Value;
 use upose3d::density::RealNvp;
@@ -57,40 +56,13 @@ fn read_json(path: &Path) -> Value {
     .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
-/// The first golden point whose `log G` the Rust flow does not reproduce.
-fn flow_mismatch(flow: &RealNvp, points: &[Value], expected: &[f64]) -> Option<String> {
-    let got: Vec<f64> = points
-        .iter()
-        .map(|p| {
-            flow.log_density(&Vector2::new(
-                p[0].as_f64().unwrap(),
-                p[1].as_f64().unwrap(),
-            ))
-        })
-        .collect();
-    tolerance::f64_mismatch(&got, expected)
-        .map(|(i, got, want)| format!("log G{}: {got} vs {want}", points[i]))
-}
-
 #[test]
 fn the_shipped_flow_matches_pytorch() {
     let model = shipped_compiler();
     let flow = RealNvp::from_file(&sibling(&model, ".flow.json")).expect("flow parses");
     let golden = read_json(&sibling(&model, ".flow.golden.json"));
-    let points = golden["points"].as_array().expect("points");
-    let mut expected: Vec<f64> = golden["log_g"]
-        .as_array()
-        .expect("log_g")
-        .iter()
-        .map(|v| v.as_f64().expect("number"))
-        .collect();
-    assert!(points.len() >= 10);
-    if let Some(message) = flow_mismatch(&flow, points, &expected) {
-        panic!("{message}");
-    }
-    // Power: one value moved by 10× its tolerance is caught.
-    expected[3] += tolerance::POWER_FACTOR * tolerance::f64_tolerance(expected[3]);
-    assert!(flow_mismatch(&flow, points, &expected).is_some());
+    assert!(golden["points"].as_array().expect("points").len() >= 10);
+    tolerance::check_flow_golden(&flow, &golden, 3);
 }
 
 fn array_of(value: &Value) -> ArrayD<f32> {

@@ -28,8 +28,6 @@ use tower_http::request_id::{
 };
 use tower_http::trace::TraceLayer;
 
-use crate::compiler::Compiler;
-use crate::estimator::{BlazePose, RleEstimator};
 use crate::models::ModelRegistry;
 use crate::pipeline::{Models, Pipeline};
 use crate::rigs::RigStore;
@@ -71,10 +69,7 @@ pub struct Auth {
 /// Everything the model loader hands over when the service becomes ready.
 pub struct LoadedModels {
     pub registry: ModelRegistry,
-    pub compiler: Option<Compiler>,
-    pub blazepose: Option<BlazePose>,
-    /// Every `rle` 2D estimator, chosen per request by `options.estimator`.
-    pub rle: Vec<RleEstimator>,
+    pub models: Models,
 }
 
 impl AppState {
@@ -108,11 +103,7 @@ impl AppState {
     /// Marks the service ready with its loaded models (once): the pipeline gets
     /// them first, readiness follows.
     pub fn set_models(&self, models: LoadedModels) {
-        self.pipeline.set_models(Models {
-            compiler: models.compiler,
-            blazepose: models.blazepose,
-            rle: models.rle,
-        });
+        self.pipeline.set_models(models.models);
         let _ = self.registry.set(Arc::new(models.registry));
     }
 

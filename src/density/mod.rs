@@ -44,14 +44,12 @@ impl DensityError {
 pub fn rle_density(flow_path: Option<&std::path::Path>) -> Result<ResidualModel, DensityError> {
     match flow_path {
         Some(path) => {
-            let bytes = std::fs::read(path).map_err(|e| DensityError::Read {
+            let unreadable = |message: String| DensityError::Read {
                 path: path.display().to_string(),
-                message: e.to_string(),
-            })?;
-            let text = std::str::from_utf8(&bytes).map_err(|e| DensityError::Read {
-                path: path.display().to_string(),
-                message: e.to_string(),
-            })?;
+                message,
+            };
+            let bytes = std::fs::read(path).map_err(|e| unreadable(e.to_string()))?;
+            let text = std::str::from_utf8(&bytes).map_err(|e| unreadable(e.to_string()))?;
             let flow = RealNvp::from_json(text)?;
             let scale = flow.q_scale;
             let cache = cache_path(path);

@@ -38,8 +38,18 @@ pub use poses::DEFAULT_KEYPOINT_SCORE;
 pub use solve::{solve_without_compiler, Solved, DEFAULT_MAX_SIGMA_3D_MM, MAX_TEMPORAL_FRAMES};
 pub use stage2d::{relabel_mirrored, Stack2d, PERSON_BOX_GROWTH};
 
-use crate::compiler::Compiler;
-use crate::estimator::{BlazePose, RleEstimator};
+use crate::compiler::{Compiler, CompilerError};
+use crate::estimator::{BlazePose, EstimatorError, RleEstimator};
+use crate::models::ModelRegistry;
+
+/// Why the stages could not be built from a loaded registry.
+#[derive(Debug, thiserror::Error)]
+pub enum StageLoadError {
+    #[error("pose compiler: {0}")]
+    Compiler(#[from] CompilerError),
+    #[error("2D estimator: {0}")]
+    Estimator(#[from] EstimatorError),
+}
 
 /// The models the stages run, handed over once they are loaded and warmed up.
 #[derive(Default)]
@@ -48,6 +58,18 @@ pub struct Models {
     pub blazepose: Option<BlazePose>,
     /// Every `rle` 2D estimator, chosen per request by `options.estimator`.
     pub rle: Vec<RleEstimator>,
+}
+
+impl Models {
+    /// The stages of every model the registry holds: its first compiler, the
+    /// BlazePose pair, every `rle` estimator.
+    pub fn from_registry(registry: &ModelRegistry) -> Result<Self, StageLoadError> {
+        Ok(Self {
+            compiler: Compiler::from_registry(registry)?,
+            blazepose: BlazePose::from_registry(registry)?,
+            rle: RleEstimator::all_from_registry(registry)?,
+        })
+    }
 }
 
 struct LoadedStages {

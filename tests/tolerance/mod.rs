@@ -77,3 +77,32 @@ pub fn worst_difference(got: &[f64], want: &[f64]) -> f64 {
         })
         .fold(0.0, f64::max)
 }
+
+/// A flow's `log G` against a golden `{"points": [[x, y], …], "log_g": […]}`
+/// (PyTorch or NumPy float64) to the float64 reordering tolerance; then the power
+/// check: `log_g[moved]` moved by [`POWER_FACTOR`] × its tolerance must be caught.
+pub fn check_flow_golden(
+    flow: &upose3d::density::RealNvp,
+    golden: &serde_json::Value,
+    moved: usize,
+) {
+    let point = |p: &serde_json::Value| {
+        nalgebra::Vector2::new(p[0].as_f64().expect("x"), p[1].as_f64().expect("y"))
+    };
+    let points = golden["points"].as_array().expect("points");
+    let got: Vec<f64> = points.iter().map(|p| flow.log_density(&point(p))).collect();
+    let mut expected: Vec<f64> = golden["log_g"]
+        .as_array()
+        .expect("log_g")
+        .iter()
+        .map(|v| v.as_f64().expect("number"))
+        .collect();
+    if let Some((i, got, want)) = f64_mismatch(&got, &expected) {
+        panic!("log G{}: {got} vs {want}", points[i]);
+    }
+    expected[moved] += POWER_FACTOR * f64_tolerance(expected[moved]);
+    assert!(
+        f64_mismatch(&got, &expected).is_some(),
+        "a moved log G passed"
+    );
+}

@@ -69,7 +69,7 @@ def portable_paths(text: str) -> str:
     text = text.replace(str(REPO) + "/", "").replace(str(REPO.parent / "shared") + "/", "../shared/")
     return re.sub(r"/tmp/[A-Za-z0-9_.-]+", "<tmp>", text)
 sys.path.insert(0, str(REPO / "training"))
-from upose3d_train.serving import Http, start_server  # noqa: E402
+from upose3d_train.serving import Http, start_server, stop_server  # noqa: E402
 
 from upose3d_train import camera as cam_mod  # noqa: E402
 from upose3d_train import mocap, paths, skeleton, synth  # noqa: E402
@@ -182,14 +182,6 @@ def wait_ready(http: Http, proc, seconds: float = 300) -> int | None:
             return status
         time.sleep(0.2)
     return status
-
-
-def stop_server(proc) -> None:
-    proc.terminate()
-    try:
-        proc.wait(timeout=30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
 
 
 # ---------------------------------------------------------------- scoring helpers

@@ -61,9 +61,8 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "training"))
 from upose3d_train import paths  # noqa: E402
-from upose3d_train.serving import Http, start_server  # noqa: E402
+from upose3d_train.serving import Http, start_server, stop_server  # noqa: E402
 
-DATA_RELATIVE = Path("data") / "h36m-dev" / "h36m_dev_s1-s8.npz"
 DEFAULT_OUT = paths.cache_dir() / "h36m_eval.json"
 WINDOW = 27
 N_VIEWS = 4
@@ -338,7 +337,7 @@ def fmt(x, digits=1):
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=None, help="the npz (default $UPOSE3D_SHARED/" + str(DATA_RELATIVE) + ")")
+    ap.add_argument("--data", type=Path, default=None, help="the npz (default $UPOSE3D_SHARED/data/h36m-dev/h36m_dev_s1-s8.npz)")
     ap.add_argument("--url", help="use a running server instead of starting one")
     ap.add_argument("--bin", type=Path, default=REPO / "target/release/upose3d")
     ap.add_argument("--models", type=Path, default=REPO / "models")
@@ -355,7 +354,7 @@ def main() -> int:
     if not (0 <= args.offset < args.every):
         ap.error("--offset must be in 0..every-1")
 
-    data_path = args.data or paths.shared_dir() / DATA_RELATIVE
+    data_path = args.data or paths.h36m_dev_file()
     if not data_path.exists():
         print(f"h36m-dev not found at {data_path} (set UPOSE3D_SHARED or --data): skipped", file=sys.stderr)
         return 0
@@ -432,11 +431,7 @@ def main() -> int:
                 print(f"[{wi + 1}/{len(windows)} windows, {el:.0f} s] MPJPE mm: {line}", flush=True)
     finally:
         if proc is not None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            stop_server(proc)
         if tmp is not None:
             tmp.cleanup()
     elapsed = time.time() - started

@@ -70,7 +70,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "training"))
-from upose3d_train.serving import Http, start_server  # noqa: E402
+from upose3d_train.serving import Http, start_server, stop_server  # noqa: E402
 
 
 def portable_paths(text: str) -> str:
@@ -881,11 +881,7 @@ def main() -> int:
         _, models_doc, _, _ = http.call("GET", "/v1/models")
     finally:
         if proc is not None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            stop_server(proc)
         tmp.cleanup()
 
     zero_conf = {rig_names[r]: int((kp[r][:, [i for i, _ in SENT], 2] == 0).sum()) for r in range(V)}

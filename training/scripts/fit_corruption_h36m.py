@@ -1,6 +1,6 @@
 """Fit the synthetic 2D corruption to a real detector: Stacked Hourglass on Human3.6M.
 
-Reads ``/work/shared/data/h36m-dev/h36m_dev_s1-s8.npz`` (S1, S5-S8; 2D detections of 4
+Reads ``$UPOSE3D_SHARED/data/h36m-dev/h36m_dev_s1-s8.npz`` (default ``<repo>/../shared``) (S1, S5-S8; 2D detections of 4
 cameras with GT 3D; see that folder's README), projects the GT 3D into each camera with
 the H36M distortion model and measures the detector's 2D errors against it:
 
@@ -45,10 +45,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from upose3d_train import synth  # noqa: E402
+from upose3d_train import paths, synth  # noqa: E402
 from upose3d_train.camera import Camera  # noqa: E402
 
-DATA = Path("/work/shared/data/h36m-dev/h36m_dev_s1-s8.npz")
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 STATS_OUT = CONFIGS / "h36m-sh-error-stats.json"
 PRESET_OUT = CONFIGS / "corruption-h36m-sh.json"
@@ -324,7 +323,7 @@ def print_joint_table(title: str, real: dict, syn: dict | None = None) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", type=Path, default=DATA)
+    ap.add_argument("--data", type=Path, default=paths.h36m_dev_file())
     ap.add_argument("--stride", type=int, default=1, help="use every N-th frame of the file")
     ap.add_argument("--synth-samples", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=0)

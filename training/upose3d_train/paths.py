@@ -1,7 +1,7 @@
 """Filesystem locations used by the toolkit, all resolved relative to the repository.
 
 Owns: the repository root, the shared data folder (``../shared`` next to the repository,
-overridable with ``UPOSE3D_SHARED``), the mocap folder inside it, and the git-ignored
+overridable with ``UPOSE3D_SHARED``), the mocap folder and the h36m-dev file inside it, and the git-ignored
 cache folder (``training/.cache``, overridable with ``UPOSE3D_CACHE``). Nothing here
 hard-codes an absolute path.
 """
@@ -28,6 +28,11 @@ def shared_dir() -> Path:
 def mocap_dir() -> Path:
     """Folder holding one sub-folder of BVH files per mocap source."""
     return shared_dir() / "data" / "mocap"
+
+
+def h36m_dev_file() -> Path:
+    """The h36m-dev evaluation file (real 2D detections with GT 3D; never copied here)."""
+    return shared_dir() / "data" / "h36m-dev" / "h36m_dev_s1-s8.npz"
 
 
 def cache_dir() -> Path:

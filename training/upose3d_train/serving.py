@@ -1,7 +1,7 @@
 """Starting the upose3d server from the toolkit's benchmark scripts.
 
 Owns: launching ``upose3d serve`` on an ephemeral port and returning its base URL
-from the "listening on http://ADDR" log line, and a small JSON-over-HTTP client. The
+from the "listening on http://ADDR" log line, stopping it, and a small JSON-over-HTTP client. The
 scripts in ``training/scripts`` share them.
 """
 
@@ -51,6 +51,15 @@ def start_server(binary: Path, models: Path, data_dir: Path, rayon_threads: int,
             return proc, match.group(1), log, cmd
     proc.kill()
     raise RuntimeError(f"server did not log 'listening on' in {seconds:.0f} s:\n" + "\n".join(log))
+
+
+def stop_server(proc: subprocess.Popen, seconds: float = 30.0) -> None:
+    """Stops a server from ``start_server``: SIGTERM (graceful), SIGKILL after ``seconds``."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=seconds)
+    except subprocess.TimeoutExpired:
+        proc.kill()
 
 
 class Http:
