@@ -56,6 +56,11 @@ pub struct ServeConfig {
         default_value = ""
     )]
     pub cors_origins: Vec<String>,
+    /// Frames between the starts of the pose compiler's windows (default: its
+    /// window length, every frame refined once; 1: a window centred on every frame,
+    /// at window-length times the compute).
+    #[arg(long, env = "UPOSE3D_COMPILER_STRIDE", value_parser = clap::value_parser!(u64).range(1..))]
+    pub compiler_stride: Option<u64>,
     /// Log format.
     #[arg(long, env = "UPOSE3D_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,

@@ -63,9 +63,10 @@ struct EvalArgs {
         default_value = "dlt,ransac,exclusion,mle,upose3d,mle+temporal,upose3d+temporal"
     )]
     methods: Vec<String>,
-    /// The temporal methods' acceleration prior, mm per frame² per axis.
-    #[arg(long, default_value_t = upose3d::eval::DEFAULT_ACCELERATION_SD_MM)]
-    acceleration_sd_mm: f64,
+    /// The temporal methods' acceleration prior: `auto` (from each clip) or mm per
+    /// frame² per axis.
+    #[arg(long, default_value = "auto")]
+    acceleration_sd: upose3d::schema::AccelerationSd,
     /// Methods on the scaling sets.
     #[arg(
         long,
@@ -98,6 +99,9 @@ struct EvalArgs {
     /// Override the loaded compiler's factor on the fused (`upose3d`) covariance.
     #[arg(long)]
     compiler_covariance_scale: Option<f64>,
+    /// Frames between the compiler's windows (default: its window length).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    compiler_stride: Option<u64>,
     #[arg(long, default_value = "models")]
     models: PathBuf,
     #[arg(long, env = "UPOSE3D_ORT_LIB")]
@@ -200,6 +204,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         args.ort_lib.as_deref(),
         args.intra_threads,
         (None, None),
+        None,
     )?;
     let blazepose = pipeline.blazepose().flatten().cloned().with_context(|| {
         format!(
@@ -314,6 +319,7 @@ fn offline_pipeline(
     ort_lib: Option<&std::path::Path>,
     intra_threads: usize,
     (sigma_scale, covariance_scale): (Option<f64>, Option<f64>),
+    stride: Option<u64>,
 ) -> anyhow::Result<Pipeline> {
     let library = locate_ort_library(ort_lib)?;
     let environment = init_ort(&library)?;
@@ -330,6 +336,7 @@ fn offline_pipeline(
         compiler.fusion.sigma_scale = sigma_scale.unwrap_or(compiler.fusion.sigma_scale);
         compiler.fusion.covariance_scale =
             covariance_scale.unwrap_or(compiler.fusion.covariance_scale);
+        compiler.stride = stride.map_or(compiler.stride, |s| s as usize);
     }
     Ok(Pipeline::with_models(models))
 }
@@ -373,6 +380,7 @@ async fn eval(args: EvalArgs) -> anyhow::Result<()> {
         args.ort_lib.as_deref(),
         args.intra_threads,
         (args.compiler_sigma_scale, args.compiler_covariance_scale),
+        args.compiler_stride,
     )?;
     let config = EvalConfig {
         main_set: args.set.clone(),
@@ -380,7 +388,7 @@ async fn eval(args: EvalArgs) -> anyhow::Result<()> {
         scaling_sets: report::scaling_files(&args.scaling_dir),
         scaling_methods,
         limit: args.limit,
-        acceleration_sd_mm: args.acceleration_sd_mm,
+        acceleration_sd: args.acceleration_sd,
     };
     eprintln!(
         "main set {}, {} scaling sets, {} rayon threads",

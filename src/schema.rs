@@ -63,6 +63,98 @@ pub enum Solver {
     Lbfgs,
 }
 
+/// `options.acceleration_sd`: a number (rig units per frame²) or `"auto"`, the
+/// strength estimated from the clip itself (per joint, by the evidence of its
+/// per-frame estimates).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum AccelerationSd {
+    PerFrameSquared(f64),
+    Auto,
+}
+
+/// The word that asks for the prior from the clip.
+const AUTO: &str = "auto";
+
+impl Serialize for AccelerationSd {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        match self {
+            Self::PerFrameSquared(sd) => serializer.serialize_f64(*sd),
+            Self::Auto => serializer.serialize_str(AUTO),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for AccelerationSd {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        struct Visitor;
+        impl serde::de::Visitor<'_> for Visitor {
+            type Value = AccelerationSd;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a number (rig units per frame²) or \"auto\"")
+            }
+            fn visit_f64<E: serde::de::Error>(self, v: f64) -> Result<Self::Value, E> {
+                Ok(AccelerationSd::PerFrameSquared(v))
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<Self::Value, E> {
+                Ok(AccelerationSd::PerFrameSquared(v as f64))
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<Self::Value, E> {
+                Ok(AccelerationSd::PerFrameSquared(v as f64))
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Self::Value, E> {
+                if v == AUTO {
+                    Ok(AccelerationSd::Auto)
+                } else {
+                    Err(E::invalid_value(serde::de::Unexpected::Str(v), &self))
+                }
+            }
+        }
+        deserializer.deserialize_any(Visitor)
+    }
+}
+
+impl utoipa::PartialSchema for AccelerationSd {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        use utoipa::openapi::schema::{ObjectBuilder, OneOfBuilder, SchemaType, Type};
+        OneOfBuilder::new()
+            .item(ObjectBuilder::new().schema_type(SchemaType::Type(Type::Number)))
+            .item(
+                ObjectBuilder::new()
+                    .schema_type(SchemaType::Type(Type::String))
+                    .enum_values(Some([AUTO])),
+            )
+            .description(Some(
+                "Rig units per frame², or \"auto\": estimated from the clip per joint",
+            ))
+            .into()
+    }
+}
+
+impl utoipa::ToSchema for AccelerationSd {}
+
+impl std::str::FromStr for AccelerationSd {
+    type Err = String;
+    /// `auto` or a positive number (command lines).
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        if s == AUTO {
+            return Ok(Self::Auto);
+        }
+        match s.parse::<f64>() {
+            Ok(sd) if sd.is_finite() && sd > 0.0 => Ok(Self::PerFrameSquared(sd)),
+            _ => Err(format!("{s:?}: expected \"auto\" or a positive number")),
+        }
+    }
+}
+
+impl std::fmt::Display for AccelerationSd {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::PerFrameSquared(sd) => write!(f, "{sd}"),
+            Self::Auto => f.write_str(AUTO),
+        }
+    }
+}
+
 /// `options` of a triangulation request; every field is optional.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -89,9 +181,16 @@ pub struct TriangulateOptions {
     pub max_sigma_3d: Option<f64>,
     /// `mle`, `upose3d`: solve each joint's trajectory over the request's frames with
     /// a Gaussian prior of this standard deviation on its acceleration per axis (rig
-    /// units per frame²); absent: every frame on its own.
+    /// units per frame²), or `"auto"`: the strength each joint's own motion in the
+    /// clip supports; absent (and no `acceleration_sd_per_s2`): every frame on its own.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub acceleration_sd: Option<f64>,
+    pub acceleration_sd: Option<AccelerationSd>,
+    /// The same prior in rig units per second², with `frame_rate`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub acceleration_sd_per_s2: Option<f64>,
+    /// Frames per second of the clip (needed by `acceleration_sd_per_s2`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame_rate: Option<f64>,
 }
 
 /// One view of one frame: 2D keypoints in raw (distorted) image pixels.
@@ -163,11 +262,25 @@ pub struct TriangulateResponse {
     pub units: String,
     pub method: Method,
     pub frames: Vec<FrameOutput>,
+    /// `acceleration_sd: "auto"`: the prior the clip supported.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub temporal_prior: Option<TemporalPriorOutput>,
     /// Things the server noticed and worked around (never silently).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub warnings: Vec<String>,
     /// Milliseconds per stage and in total.
     pub timing_ms: BTreeMap<String, f64>,
+}
+
+/// With `acceleration_sd: "auto"`: what the clip said about its own motion.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct TemporalPriorOutput {
+    /// How much larger the clip's frame-to-frame scatter is than the per-frame
+    /// covariances (variance ratio, on the grid 1/4 … 16).
+    pub noise_scale: f64,
+    /// Per joint, the acceleration sd the trajectories were refined with (rig units
+    /// per frame²); null where a joint had too few frames (left per frame).
+    pub acceleration_sd: Vec<Option<f64>>,
 }
 
 /// `options` of a `/v1/poses` request; every field is optional.
@@ -209,9 +322,15 @@ pub struct PosesOptions {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_sigma_3d: Option<f64>,
     /// As in `/v1/triangulate`: trajectories over the request's frames with this
-    /// acceleration standard deviation (rig units per frame²).
+    /// acceleration standard deviation (rig units per frame²), or `"auto"`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub acceleration_sd: Option<f64>,
+    pub acceleration_sd: Option<AccelerationSd>,
+    /// As in `/v1/triangulate`: the prior in rig units per second², with `frame_rate`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub acceleration_sd_per_s2: Option<f64>,
+    /// Frames per second of the clip.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame_rate: Option<f64>,
 }
 
 impl PosesOptions {
@@ -226,6 +345,8 @@ impl PosesOptions {
             solver: self.solver,
             max_sigma_3d: self.max_sigma_3d,
             acceleration_sd: self.acceleration_sd,
+            acceleration_sd_per_s2: self.acceleration_sd_per_s2,
+            frame_rate: self.frame_rate,
         }
     }
 }
@@ -310,6 +431,9 @@ pub struct PosesResponse {
     /// `options.return_2d`: per frame, one entry per view of the request.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub views_2d: Option<Vec<Vec<View2dOutput>>>,
+    /// `acceleration_sd: "auto"`: the prior the clip supported.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub temporal_prior: Option<TemporalPriorOutput>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub warnings: Vec<String>,
     pub timing_ms: BTreeMap<String, f64>,

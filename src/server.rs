@@ -120,10 +120,14 @@ fn spawn_model_loader(
         intra_threads: config.intra_threads,
         pool_size: config.pool_size,
     };
+    let stride = config.compiler_stride;
     tokio::spawn(async move {
         let loaded = tokio::task::spawn_blocking(move || {
             let registry = ModelRegistry::load_dirs(&environment, &dirs, &options)?;
-            let models = Models::from_registry(&registry)?;
+            let mut models = Models::from_registry(&registry)?;
+            if let (Some(compiler), Some(stride)) = (models.compiler.as_mut(), stride) {
+                compiler.stride = stride as usize;
+            }
             Ok::<_, ServerError>(LoadedModels { registry, models })
         })
         .await;
@@ -135,7 +139,7 @@ fn spawn_model_loader(
                 );
                 let stages = &models.models;
                 if let Some(compiler) = &stages.compiler {
-                    tracing::info!(model = %compiler.model.name, window = compiler.window, "pose compiler ready");
+                    tracing::info!(model = %compiler.model.name, window = compiler.window, stride = compiler.stride, "pose compiler ready");
                 }
                 if let Some(bp) = &stages.blazepose {
                     tracing::info!(

@@ -12,12 +12,16 @@ use upose3d::compiler::Compiler;
 use upose3d::models::{ModelRegistry, RegistryOptions};
 use upose3d::pipeline::{validate, Models, Pipeline};
 use upose3d::runtime::{init_ort, locate_ort_library};
-use upose3d::schema::{FrameInput, Method, TriangulateOptions, TriangulateRequest};
+use upose3d::schema::{AccelerationSd, FrameInput, Method, TriangulateOptions, TriangulateRequest};
 
 /// The far-point failure: an answered joint this far from the truth (mm).
 const FAR_MM: f64 = 2000.0;
-/// The benchmark's acceleration prior (mm per frame²).
-const ACCELERATION_SD_MM: f64 = 3.0;
+/// The priors tried: the benchmark's former fixed one (mm per frame²) and the clip's own.
+const PRIORS: [Option<AccelerationSd>; 3] = [
+    None,
+    Some(AccelerationSd::PerFrameSquared(3.0)),
+    Some(AccelerationSd::Auto),
+];
 
 #[derive(Deserialize)]
 struct Fixture {
@@ -67,7 +71,8 @@ async fn no_method_answers_a_joint_metres_from_the_truth() {
     let mut answered = 0;
     for case in &fixture.cases {
         for method in [Method::Dlt, Method::Ransac, Method::Mle, Method::Upose3d] {
-            for temporal in [false, true] {
+            for prior in PRIORS {
+                let temporal = prior.is_some();
                 if temporal && !matches!(method, Method::Mle | Method::Upose3d) {
                     continue;
                 }
@@ -82,7 +87,7 @@ async fn no_method_answers_a_joint_metres_from_the_truth() {
                     frames,
                     options: TriangulateOptions {
                         method,
-                        acceleration_sd: temporal.then_some(ACCELERATION_SD_MM),
+                        acceleration_sd: prior,
                         ..Default::default()
                     },
                 };
@@ -108,7 +113,7 @@ async fn no_method_answers_a_joint_metres_from_the_truth() {
                         .sqrt();
                     assert!(
                         error <= FAR_MM,
-                        "sample {}, {} (temporal: {temporal}), joint {} ({}): {error:.0} mm from the truth, covariance {:?}",
+                        "sample {}, {} (prior: {prior:?}), joint {} ({}): {error:.0} mm from the truth, covariance {:?}",
                         case.id,
                         method.name(),
                         j,

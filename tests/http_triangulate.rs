@@ -131,6 +131,70 @@ async fn trajectories_recover_exact_points_and_long_clips_are_refused() {
 }
 
 #[tokio::test]
+async fn the_prior_comes_from_the_clip_or_per_second_with_a_frame_rate() {
+    let server = Server::start();
+    let mut body = request("mle");
+    let frame = body["frames"][0].clone();
+    body["frames"] = json!(vec![frame; 8]);
+    body["options"]["acceleration_sd"] = json!("auto");
+    let (status, out) = post(&server, &body).await;
+    assert_eq!(status, 200, "{out}");
+    assert_points_within(&json!({"frames": [out["frames"][3].clone()]}), 1e-3);
+    let prior = &out["temporal_prior"];
+    assert!(prior["noise_scale"].as_f64().unwrap() > 0.0, "{out}");
+    assert_eq!(
+        prior["acceleration_sd"].as_array().unwrap().len(),
+        3,
+        "{out}"
+    );
+
+    body["options"] =
+        json!({"method": "mle", "acceleration_sd_per_s2": 2700.0, "frame_rate": 30.0});
+    let (status, out) = post(&server, &body).await;
+    assert_eq!(status, 200, "{out}");
+    assert!(
+        out.get("temporal_prior").is_none(),
+        "a fixed prior is not reported: {out}"
+    );
+    assert_points_within(&json!({"frames": [out["frames"][3].clone()]}), 1e-3);
+
+    for (options, field) in [
+        (
+            json!({"method": "mle", "acceleration_sd_per_s2": 2700.0}),
+            "options.frame_rate",
+        ),
+        (
+            json!({"method": "mle", "acceleration_sd": 3.0, "acceleration_sd_per_s2": 2700.0}),
+            "options.acceleration_sd_per_s2",
+        ),
+        (
+            json!({"method": "mle", "acceleration_sd": -1.0}),
+            "options.acceleration_sd",
+        ),
+        (
+            json!({"method": "dlt", "acceleration_sd": "auto"}),
+            "options.acceleration_sd",
+        ),
+        (
+            json!({"method": "mle", "acceleration_sd_per_s2": 10.0, "frame_rate": 0.0}),
+            "options.frame_rate",
+        ),
+    ] {
+        body["options"] = options;
+        let (status, out) = post(&server, &body).await;
+        assert_eq!(status, 422, "{field}: {out}");
+        assert_eq!(out["error"]["field"], field, "{out}");
+    }
+    body["options"] = json!({"method": "mle", "acceleration_sd": "fast"});
+    let (status, out) = post(&server, &body).await;
+    assert!(status == 400 || status == 422, "{status}: {out}");
+    assert!(
+        out["error"]["message"].as_str().unwrap().contains("auto"),
+        "{out}"
+    );
+}
+
+#[tokio::test]
 async fn a_joint_seen_by_one_view_is_null() {
     let server = Server::start();
     let mut body = request("dlt");

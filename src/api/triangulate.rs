@@ -38,6 +38,7 @@ pub async fn triangulate(
         units: clip.units,
         method,
         frames: solved.frames,
+        temporal_prior: solved.temporal_prior,
         warnings: Vec::new(),
         timing_ms,
     }))

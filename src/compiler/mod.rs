@@ -46,6 +46,9 @@ pub struct Compiler {
     /// The fusion calibration (`<model>.fusion.json`, else none): the temperature of
     /// its sigmas in the MLE and the factor on the fused covariance.
     pub fusion: Fusion,
+    /// Frames between the starts of consecutive windows ([`window_plan`]); the
+    /// window's length by default: every frame refined once.
+    pub stride: usize,
 }
 
 /// `[frame][view][request joint]`: `(mu′, sigma′)` in undistorted pixels of the view.
@@ -92,6 +95,7 @@ impl Compiler {
         let fusion = fusion::calibration(&model.path).map_err(fail)?;
         Ok(Self {
             window: *window,
+            stride: (*window).max(1),
             joints: model.metadata.joint_names.clone(),
             density,
             fusion,
@@ -107,8 +111,12 @@ impl Compiler {
             .collect()
     }
 
-    /// Refines every frame of the clip: one window per frame, centred on it, edges
-    /// padded by repeating the first and last frames.
+    /// Refines every frame of the clip. The model answers every frame of its window
+    /// (it is trained on all of them), so the clip is covered by windows
+    /// [`window_plan`] lays out, `stride` frames apart (1: a window centred on every
+    /// frame; the window's length: each frame refined once), and each frame takes
+    /// the answer of the window where it sits most centrally. Clips shorter than the
+    /// window are padded by repeating their first and last frames.
     pub async fn refine(
         &self,
         cameras: &[Camera],
@@ -119,17 +127,20 @@ impl Compiler {
         let views = cameras.len();
         let mut refined: RefinedClip =
             vec![vec![vec![None; request_joints.len()]; views]; frames.len()];
-        let frames_per_batch = (MAX_BATCH / views.max(1)).max(1);
-        for first in (0..frames.len()).step_by(frames_per_batch) {
-            let centres: Vec<usize> =
-                (first..(first + frames_per_batch).min(frames.len())).collect();
-            let clouds = centres
+        if frames.is_empty() {
+            return Ok(refined);
+        }
+        let plan = window_plan(frames.len(), self.window, self.stride);
+        let windows_per_batch = (MAX_BATCH / views.max(1)).max(1);
+        for (batch, starts) in plan.starts.chunks(windows_per_batch).enumerate() {
+            let first_window = batch * windows_per_batch;
+            let clouds = starts
                 .iter()
-                .map(|&t| {
+                .map(|&start| {
                     build_point_clouds(
                         cameras,
-                        &self.window_keypoints(frames, t, &map, false),
-                        &self.window_keypoints(frames, t, &map, true),
+                        &self.window_keypoints(frames, start, &map, false),
+                        &self.window_keypoints(frames, start, &map, true),
                     )
                 })
                 .collect::<Result<Vec<_>, _>>()?;
@@ -142,36 +153,30 @@ impl Compiler {
                     ("mask".into(), mask.into_dyn()),
                 ])
                 .await?;
-            let rows = centres.len() * views;
-            let expected = [rows, self.window, self.joints.len(), 2];
+            let expected = [starts.len() * views, self.window, self.joints.len(), 2];
             let mu = output(&outputs, "mu", &self.model.name, expected)?;
             let sigma = output(&outputs, "sigma", &self.model.name, expected)?;
-            let centre_index = self.window / 2;
-            for (b, (&t, cloud)) in centres.iter().zip(&clouds).enumerate() {
+            for (t, &(window, position)) in plan.source.iter().enumerate() {
+                let Some(b) = window
+                    .checked_sub(first_window)
+                    .filter(|b| *b < starts.len())
+                else {
+                    continue;
+                };
                 for view in 0..views {
                     let row = b * views + view;
                     for (c, request) in map.iter().enumerate() {
                         let Some(k) = request else { continue };
                         let normalized_mu = [
-                            mu[[row, centre_index, c, 0]] as f64,
-                            mu[[row, centre_index, c, 1]] as f64,
+                            mu[[row, position, c, 0]] as f64,
+                            mu[[row, position, c, 1]] as f64,
                         ];
                         let normalized_sigma = [
-                            sigma[[row, centre_index, c, 0]] as f64,
-                            sigma[[row, centre_index, c, 1]] as f64,
+                            sigma[[row, position, c, 0]] as f64,
+                            sigma[[row, position, c, 1]] as f64,
                         ];
-                        let valid = normalized_mu
-                            .iter()
-                            .chain(&normalized_sigma)
-                            .all(|v| v.is_finite())
-                            && normalized_sigma.iter().all(|s| *s > 0.0);
-                        if let (true, Some(mu), Some(sigma)) = (
-                            valid,
-                            cloud.pixel_from_normalized(view, normalized_mu),
-                            cloud.pixel_sigma_from_normalized(view, normalized_sigma),
-                        ) {
-                            refined[t][view][*k] = Some((mu, sigma));
-                        }
+                        refined[t][view][*k] =
+                            pixel_answer(&clouds[b], view, normalized_mu, normalized_sigma);
                     }
                 }
             }
@@ -179,20 +184,20 @@ impl Compiler {
         Ok(refined)
     }
 
-    /// The window centred on frame `t` in compiler joint order: keypoints, or their
-    /// sigma when `sigma` is set. `[T][V][J]`.
+    /// The window starting at frame `start` (negative or past the end: the edge frame
+    /// repeated) in compiler joint order: keypoints, or their sigma when `sigma` is
+    /// set. `[T][V][J]`.
     fn window_keypoints(
         &self,
         frames: &[Vec<ViewKeypoints>],
-        t: usize,
+        start: isize,
         map: &[Option<usize>],
         sigma: bool,
     ) -> Vec<Vec<Vec<Option<[f64; 2]>>>> {
-        let half = self.window / 2;
-        let last = frames.len().saturating_sub(1);
+        let last = frames.len().saturating_sub(1) as isize;
         (0..self.window)
             .map(|i| {
-                let frame = &frames[(t + i).saturating_sub(half).min(last)];
+                let frame = &frames[(start + i as isize).clamp(0, last) as usize];
                 frame
                     .iter()
                     .map(|view| {
@@ -208,6 +213,76 @@ impl Compiler {
             })
             .collect()
     }
+}
+
+/// The model's normalized answer in undistorted pixels of the view, if it is a
+/// usable one (finite, positive sigma, inside the cloud's frame).
+fn pixel_answer(
+    cloud: &crate::triangulate::PointClouds,
+    view: usize,
+    normalized_mu: [f64; 2],
+    normalized_sigma: [f64; 2],
+) -> CompilerKeypoint {
+    let valid = normalized_mu
+        .iter()
+        .chain(&normalized_sigma)
+        .all(|v| v.is_finite())
+        && normalized_sigma.iter().all(|s| *s > 0.0);
+    if !valid {
+        return None;
+    }
+    Some((
+        cloud.pixel_from_normalized(view, normalized_mu)?,
+        cloud.pixel_sigma_from_normalized(view, normalized_sigma)?,
+    ))
+}
+
+/// How a clip is covered by model windows.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct WindowPlan {
+    /// First frame of each window (negative: the clip is shorter than the window,
+    /// or a window centred on an edge frame; those positions repeat the edge frame).
+    pub starts: Vec<isize>,
+    /// Per frame of the clip: the window it is answered from and its position there.
+    pub source: Vec<(usize, usize)>,
+}
+
+/// Windows of `window` frames every `stride` frames over a clip of `frames`: with
+/// stride 1, one centred on every frame (edges padded); otherwise from the first
+/// frame on, the last one ending at the clip's end, each frame answered where it is
+/// nearest its window's centre (ties: the earlier window).
+pub fn window_plan(frames: usize, window: usize, stride: usize) -> WindowPlan {
+    let window = window.max(1);
+    let half = (window / 2) as isize;
+    let n = frames as isize;
+    let starts: Vec<isize> = if stride <= 1 || frames <= window {
+        if frames <= window && stride > 1 {
+            // One window, the clip in its middle.
+            vec![-(((window - frames) / 2) as isize)]
+        } else {
+            (0..n).map(|t| t - half).collect()
+        }
+    } else {
+        let last = n - window as isize;
+        let mut starts: Vec<isize> = (0..=last).step_by(stride).collect();
+        if starts.last() != Some(&last) {
+            starts.push(last);
+        }
+        starts
+    };
+    let source = (0..n)
+        .map(|t| {
+            let (w, start) = starts
+                .iter()
+                .enumerate()
+                .filter(|(_, &s)| s <= t && t < s + window as isize)
+                .min_by_key(|(_, &s)| (t - s - half).abs())
+                .map(|(w, &s)| (w, s))
+                .unwrap_or((0, starts[0]));
+            (w, (t - start) as usize)
+        })
+        .collect();
+    WindowPlan { starts, source }
 }
 
 /// Stacks per-window clouds `[V, T, J, V, F]` into one batch `[B·V, T, J, V, F]`.
@@ -251,4 +326,53 @@ fn output<'a>(
         .view()
         .into_dimensionality()
         .map_err(|e| fail(format!("output `{name}`: {e}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every frame answered once, from a window that holds it.
+    fn check_cover(frames: usize, window: usize, stride: usize) -> WindowPlan {
+        let plan = window_plan(frames, window, stride);
+        assert_eq!(plan.source.len(), frames);
+        for (t, &(w, position)) in plan.source.iter().enumerate() {
+            assert!(position < window, "frame {t}");
+            assert_eq!(plan.starts[w] + position as isize, t as isize, "frame {t}");
+        }
+        plan
+    }
+
+    #[test]
+    fn stride_one_centres_a_window_on_every_frame() {
+        let plan = check_cover(5, 3, 1);
+        assert_eq!(plan.starts, vec![-1, 0, 1, 2, 3]);
+        assert!(plan.source.iter().all(|&(_, position)| position == 1));
+    }
+
+    #[test]
+    fn a_window_long_stride_refines_every_frame_once_and_ends_at_the_clip_end() {
+        let plan = check_cover(27, 9, 9);
+        assert_eq!(plan.starts, vec![0, 9, 18]);
+        let plan = check_cover(30, 9, 9);
+        assert_eq!(plan.starts, vec![0, 9, 18, 21]);
+        // Frames 21..27 sit in both of the last windows: the more central one answers.
+        assert_eq!(plan.source[22], (2, 4));
+        assert_eq!(plan.source[26], (3, 5));
+    }
+
+    #[test]
+    fn a_short_clip_sits_in_the_middle_of_one_window() {
+        let plan = check_cover(3, 9, 9);
+        assert_eq!(plan.starts, vec![-3]);
+        assert_eq!(plan.source, vec![(0, 3), (0, 4), (0, 5)]);
+        let plan = check_cover(1, 9, 9);
+        assert_eq!(plan.source, vec![(0, 4)]);
+    }
+
+    #[test]
+    fn a_single_frame_model_runs_once_per_frame() {
+        let plan = check_cover(4, 1, 1);
+        assert_eq!(plan.starts, vec![0, 1, 2, 3]);
+    }
 }

@@ -24,6 +24,7 @@ pub use run::{predict, EvalMethod, Predictions};
 pub use set::BenchSet;
 
 use crate::pipeline::Pipeline;
+use crate::schema::AccelerationSd;
 
 /// Errors of the benchmark harness.
 #[derive(Debug, thiserror::Error)]
@@ -71,14 +72,15 @@ pub struct EvalConfig {
     pub scaling_methods: Vec<EvalMethod>,
     /// Score only the first N samples of every set.
     pub limit: Option<usize>,
-    /// The temporal methods' acceleration prior, mm per frame² per axis.
-    pub acceleration_sd_mm: f64,
+    /// The temporal methods' acceleration prior: from each clip (`auto`), or a
+    /// fixed sd in the set's units (mm) per frame² per axis.
+    pub acceleration_sd: AccelerationSd,
 }
 
-/// Default acceleration prior of the temporal methods: the per-axis RMS acceleration
-/// of the validation motions (3.2 mm/frame² on `scaling_v1_views4.json`, a draw apart
-/// from the scored set), rounded.
-pub const DEFAULT_ACCELERATION_SD_MM: f64 = 3.0;
+/// The fixed acceleration prior the benchmark used before the prior came from the
+/// clip: the per-axis RMS acceleration of the validation motions (3.2 mm/frame² on
+/// `scaling_v1_views4.json`, a draw apart from the scored set), rounded.
+pub const FIXED_ACCELERATION_SD_MM: f64 = 3.0;
 
 /// Frames per solve: the loaded compiler's window (1 without one).
 fn window_of(pipeline: &Pipeline, methods: &[EvalMethod]) -> Result<usize, EvalError> {
@@ -108,13 +110,13 @@ pub async fn evaluate_set(
     pipeline: &Pipeline,
     set: &BenchSet,
     methods: &[EvalMethod],
-    acceleration_sd_mm: f64,
+    acceleration_sd: AccelerationSd,
     progress: &mut dyn FnMut(&BenchSet, EvalMethod, &Predictions),
 ) -> Result<SetReport, EvalError> {
     let window = window_of(pipeline, methods)?;
     let mut predictions = Vec::with_capacity(methods.len());
     for &method in methods {
-        let p = predict(pipeline, set, method, window, acceleration_sd_mm).await?;
+        let p = predict(pipeline, set, method, window, acceleration_sd).await?;
         progress(set, method, &p);
         predictions.push(p);
     }
@@ -132,7 +134,7 @@ pub async fn run_eval(
         pipeline,
         &main,
         &config.methods,
-        config.acceleration_sd_mm,
+        config.acceleration_sd,
         progress,
     )
     .await?;
@@ -145,7 +147,7 @@ pub async fn run_eval(
                 pipeline,
                 &set,
                 &config.scaling_methods,
-                config.acceleration_sd_mm,
+                config.acceleration_sd,
                 progress,
             )
             .await?,

@@ -9,7 +9,7 @@ use serde::Serialize;
 use super::set::BenchSet;
 use super::EvalError;
 use crate::pipeline::{validate, Clip, Pipeline};
-use crate::schema::Method;
+use crate::schema::{AccelerationSd, Method};
 use crate::triangulate::{self, ExclusionParams, TriangulationParams};
 
 /// A method of the benchmark: the four `/v1/triangulate` methods and Pose2Sim's
@@ -90,13 +90,13 @@ pub struct Predictions {
 
 /// Runs `method` over every sample of `set`, `window` frames per solve centred on the
 /// scored frame (the temporal methods: the whole stored clip, with
-/// `acceleration_sd` in the set's units per frame²).
+/// `acceleration_sd`: from the clip, or in the set's units per frame²).
 pub async fn predict(
     pipeline: &Pipeline,
     set: &BenchSet,
     method: EvalMethod,
     window: usize,
-    acceleration_sd: f64,
+    acceleration_sd: AccelerationSd,
 ) -> Result<Predictions, EvalError> {
     let window = if method.temporal() {
         set.clip_frames()

@@ -124,11 +124,11 @@ impl Pipeline {
 
         let frames = clip_keypoints(&plan, &poses, keypoint_threshold, pose_threshold);
         warn_thin_frames(&plan, &poses, pose_threshold, &mut warnings);
-        let (frames_out, refined) = if plan.cameras.len() < MIN_VIEWS {
+        let (frames_out, refined, temporal_prior) = if plan.cameras.len() < MIN_VIEWS {
             warnings.push(
                 "fewer than 2 cameras with a usable image: 2D results only, 3D is null".into(),
             );
-            (null_frames(frames.len(), plan.joints.len()), None)
+            (null_frames(frames.len(), plan.joints.len()), None, None)
         } else {
             let clip = Clip {
                 cameras: plan.cameras.clone(),
@@ -143,9 +143,10 @@ impl Pipeline {
                 frames,
                 refined,
                 stages: solve_stages,
+                temporal_prior,
             } = solved;
             stages.extend(solve_stages);
-            (frames, refined)
+            (frames, refined, temporal_prior)
         };
         let views_2d = options
             .return_2d
@@ -158,6 +159,7 @@ impl Pipeline {
             method: options.method,
             frames: frames_out,
             views_2d,
+            temporal_prior,
             warnings,
             timing_ms,
         };

@@ -11,9 +11,12 @@ use super::output::{frame_output, mle_frame_output, within_sigma};
 use super::{Pipeline, StageTimes};
 use crate::compiler::RefinedClip;
 use crate::density::{ResidualModel, DEFAULT_STUDENT_DOF, RLE_LAPLACE_SCALE};
-use crate::schema::{Density, FrameOutput, Method, TriangulateOptions};
+use crate::schema::{
+    AccelerationSd, Density, FrameOutput, Method, TemporalPriorOutput, TriangulateOptions,
+};
 use crate::triangulate::mle::{
-    mle_clip, refine_trajectories, CompilerBranch, MleEstimate, MleParams, TemporalParams,
+    mle_clip, refine_trajectories, AccelerationPrior, CompilerBranch, MleEstimate, MleParams,
+    TemporalParams,
 };
 use crate::triangulate::{self, RansacParams, TriangulationParams};
 
@@ -55,6 +58,23 @@ pub struct Solved {
     pub refined: Option<RefinedClip>,
     /// Time per stage (`compiler`, and the solver's name or `mle`).
     pub stages: StageTimes,
+    /// `acceleration_sd: "auto"`: the prior the clip supported.
+    pub temporal_prior: Option<TemporalPriorOutput>,
+}
+
+/// The solver's frames, and the clip's own prior when it was asked for.
+struct SolverOutput {
+    frames: Vec<FrameOutput>,
+    temporal_prior: Option<TemporalPriorOutput>,
+}
+
+impl From<Vec<FrameOutput>> for SolverOutput {
+    fn from(frames: Vec<FrameOutput>) -> Self {
+        SolverOutput {
+            frames,
+            temporal_prior: None,
+        }
+    }
 }
 
 /// The telemetry name of a method's solve stage (`upose3d` reports its MLE as `mle`).
@@ -123,7 +143,10 @@ impl Pipeline {
         })
         .await
         .map_err(|e| PipelineError::internal(format!("triangulation task failed: {e}")))?;
-        let frames = frames?;
+        let SolverOutput {
+            frames,
+            temporal_prior,
+        } = frames?;
         stages.push(solver_stage(options.method), started.elapsed());
         Ok((
             clip,
@@ -131,6 +154,7 @@ impl Pipeline {
                 frames,
                 refined,
                 stages,
+                temporal_prior,
             },
         ))
     }
@@ -151,41 +175,82 @@ pub fn solve_without_compiler(
     }
     let min_views = options.min_views.unwrap_or(triangulate::MIN_VIEWS);
     let temporal = temporal_for(options, &clip.units, clip.frames.len())?;
-    run_solver(clip, &solve, min_views, None, 1.0, temporal.as_ref())
+    run_solver(clip, &solve, min_views, None, 1.0, temporal.as_ref()).map(|out| out.frames)
 }
 
-/// The trajectory refinement `options.acceleration_sd` asks for (`mle`, `upose3d`).
+/// The trajectory refinement `options.acceleration_sd` (or
+/// `acceleration_sd_per_s2` with `frame_rate`) asks for (`mle`, `upose3d`).
 fn temporal_for(
     options: &TriangulateOptions,
     units: &str,
     frames: usize,
 ) -> Result<Option<TemporalParams>, PipelineError> {
-    let Some(sd) = options.acceleration_sd else {
+    let Some(prior) = acceleration_prior(options)? else {
         return Ok(None);
     };
-    if !(sd.is_finite() && sd > 0.0) {
-        return Err(PipelineError::invalid(
-            "options.acceleration_sd",
-            "must be a positive number (rig units per frame²)",
-        ));
-    }
+    let field = if options.acceleration_sd.is_some() {
+        "options.acceleration_sd"
+    } else {
+        "options.acceleration_sd_per_s2"
+    };
     if !matches!(options.method, Method::Mle | Method::Upose3d) {
         return Err(PipelineError::invalid(
-            "options.acceleration_sd",
+            field,
             "applies to methods `mle` and `upose3d`",
         ));
     }
     if frames > MAX_TEMPORAL_FRAMES {
         return Err(PipelineError::invalid(
-            "options.acceleration_sd",
+            field,
             format!("{frames} frames; trajectories are refined over at most {MAX_TEMPORAL_FRAMES} frames per request"),
         ));
     }
     Ok(Some(TemporalParams {
-        acceleration_sd: sd,
+        prior,
         max_iterations: TEMPORAL_MAX_ITERATIONS,
         tolerance: MleParams::for_units(units).tolerance,
     }))
+}
+
+/// The prior the options ask for, in rig units per frame², or none.
+fn acceleration_prior(
+    options: &TriangulateOptions,
+) -> Result<Option<AccelerationPrior>, PipelineError> {
+    let positive = |v: f64| v.is_finite() && v > 0.0;
+    if let Some(rate) = options.frame_rate {
+        if !positive(rate) {
+            return Err(PipelineError::invalid(
+                "options.frame_rate",
+                "must be a positive number of frames per second",
+            ));
+        }
+    }
+    match (options.acceleration_sd, options.acceleration_sd_per_s2) {
+        (None, None) => Ok(None),
+        (Some(_), Some(_)) => Err(PipelineError::invalid(
+            "options.acceleration_sd_per_s2",
+            "give `acceleration_sd` (per frame²) or `acceleration_sd_per_s2`, not both",
+        )),
+        (Some(AccelerationSd::Auto), None) => Ok(Some(AccelerationPrior::FromClip)),
+        (Some(AccelerationSd::PerFrameSquared(sd)), None) if positive(sd) => {
+            Ok(Some(AccelerationPrior::Fixed(sd)))
+        }
+        (Some(AccelerationSd::PerFrameSquared(_)), None) => Err(PipelineError::invalid(
+            "options.acceleration_sd",
+            "must be a positive number (rig units per frame²) or \"auto\"",
+        )),
+        (None, Some(sd)) if !positive(sd) => Err(PipelineError::invalid(
+            "options.acceleration_sd_per_s2",
+            "must be a positive number (rig units per second²)",
+        )),
+        (None, Some(sd)) => match options.frame_rate {
+            Some(rate) => Ok(Some(AccelerationPrior::Fixed(sd / (rate * rate)))),
+            None => Err(PipelineError::invalid(
+                "options.frame_rate",
+                "`acceleration_sd_per_s2` needs the clip's frame rate",
+            )),
+        },
+    }
 }
 
 /// The MLE over the clip (with the compiler branch when given), then the
@@ -196,7 +261,7 @@ fn mle_estimates(
     compiler: Option<&CompilerBranch<'_>>,
     min_views: usize,
     temporal: Option<&TemporalParams>,
-) -> Vec<Vec<Option<MleEstimate>>> {
+) -> (Vec<Vec<Option<MleEstimate>>>, Option<TemporalPriorOutput>) {
     let params = MleParams {
         solver: clip.solver,
         ..MleParams::for_units(&clip.units)
@@ -209,7 +274,7 @@ fn mle_estimates(
         min_views,
         &params,
     );
-    if let Some(temporal) = temporal {
+    let fit = temporal.and_then(|temporal| {
         refine_trajectories(
             &clip.cameras,
             &clip.frames,
@@ -217,9 +282,13 @@ fn mle_estimates(
             compiler,
             &mut estimates,
             temporal,
-        );
-    }
-    estimates
+        )
+    });
+    let prior = fit.map(|fit| TemporalPriorOutput {
+        noise_scale: fit.noise_scale,
+        acceleration_sd: fit.acceleration_sd,
+    });
+    (estimates, prior)
 }
 
 /// Runs the solver over the clip and formats every frame; `upose3d`'s fused
@@ -232,7 +301,7 @@ fn run_solver(
     compiler: Option<&CompilerBranch<'_>>,
     covariance_scale: f64,
     temporal: Option<&TemporalParams>,
-) -> Result<Vec<FrameOutput>, PipelineError> {
+) -> Result<SolverOutput, PipelineError> {
     match solve {
         Solve::Native(method) => {
             let params = TriangulationParams {
@@ -249,15 +318,19 @@ fn run_solver(
             Ok(estimates
                 .iter()
                 .map(|frame| frame_output(&clip.cameras, frame, &[]))
-                .collect())
+                .collect::<Vec<_>>()
+                .into())
         }
         Solve::Mle(model) => {
             let model = clip.image_density.as_ref().unwrap_or(model);
-            let estimates = mle_estimates(clip, model, None, min_views, temporal);
-            Ok(estimates
-                .iter()
-                .map(|frame| mle_frame_output(&clip.cameras, frame))
-                .collect())
+            let (estimates, temporal_prior) = mle_estimates(clip, model, None, min_views, temporal);
+            Ok(SolverOutput {
+                frames: estimates
+                    .iter()
+                    .map(|frame| mle_frame_output(&clip.cameras, frame))
+                    .collect(),
+                temporal_prior,
+            })
         }
         Solve::Upose3d { max_sigma_3d } => {
             let image = clip
@@ -269,8 +342,9 @@ fn run_solver(
             let limit = max_sigma_3d.unwrap_or(
                 DEFAULT_MAX_SIGMA_3D_MM * covariance_scale.sqrt() / mm_per_unit(&clip.units),
             );
-            let estimates = mle_estimates(clip, &image, compiler, min_views, temporal);
-            Ok(estimates
+            let (estimates, temporal_prior) =
+                mle_estimates(clip, &image, compiler, min_views, temporal);
+            let frames = estimates
                 .into_iter()
                 .map(|frame| {
                     let confident: Vec<Option<MleEstimate>> = frame
@@ -285,7 +359,11 @@ fn run_solver(
                         .collect();
                     mle_frame_output(&clip.cameras, &confident)
                 })
-                .collect())
+                .collect();
+            Ok(SolverOutput {
+                frames,
+                temporal_prior,
+            })
         }
     }
 }

@@ -16,10 +16,12 @@ use nalgebra::{Matrix2x3, Matrix3, Vector2, Vector3};
 
 use super::{JointEstimate, TriangulateError};
 
+mod prior;
 mod temporal;
 use crate::camera::Camera;
 use crate::density::{KeypointDensity, ResidualModel};
-pub use temporal::{refine_trajectories, TemporalParams};
+pub use prior::{clip_prior, ClipPrior};
+pub use temporal::{refine_trajectories, AccelerationPrior, TemporalParams};
 
 /// Default step tolerance, in millimetres (scaled to the rig's units).
 pub const DEFAULT_TOLERANCE_MM: f64 = 1e-3;

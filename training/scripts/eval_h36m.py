@@ -186,28 +186,32 @@ def select_windows(data, sequences: list[str], every: int, offset: int) -> list[
     return out
 
 
-def build_request(cams: list[H36mCam], kp_undist: np.ndarray, options: dict) -> dict:
-    """kp_undist: [WINDOW, 4, 12, 2] pinhole pixels."""
+def build_request(cams: list[H36mCam], kp_undist: np.ndarray, options: dict, sigma_px: float | None = None) -> dict:
+    """kp_undist: [WINDOW, 4, 12, 2] pinhole pixels; ``sigma_px``: one sigma sent for every keypoint."""
     frames = []
     for t in range(kp_undist.shape[0]):
         views = []
         for v, cam in enumerate(cams):
             pts = kp_undist[t, v]
-            views.append({
+            view = {
                 "camera": cam.name,
                 "keypoints": [[float(a), float(b)] if np.isfinite(a) and np.isfinite(b) else None for a, b in pts],
-            })
+            }
+            if sigma_px is not None:
+                view["sigma"] = [[sigma_px, sigma_px] for _ in pts]
+            views.append(view)
         frames.append({"views": views})
     return {"cameras": [c.spec() for c in cams], "joints": JOINTS, "frames": frames, "options": options}
 
 
-def method_runs(methods: list[str], accel: list[float]) -> list[tuple[str, dict]]:
+def method_runs(methods: list[str], accel: list[float | str]) -> list[tuple[str, dict]]:
     runs = []
     for m in methods:
         if m.endswith("+accel"):
             base = m.removesuffix("+accel")
             for sd in accel:
-                runs.append((f"{base}_accel{sd:g}", {"method": base, "acceleration_sd": float(sd)}))
+                name = f"{base}_accel{sd}" if isinstance(sd, str) else f"{base}_accel{sd:g}"
+                runs.append((name, {"method": base, "acceleration_sd": sd}))
         else:
             runs.append((m, {"method": m}))
     return runs
@@ -227,6 +231,7 @@ class Acc:
         self.mahal = []
         self.wall_ms = 0.0
         self.server_ms = 0.0
+        self.stage_ms: dict[str, float] = {}
         self.frames = 0
         self.requests = 0
         self.per_joint_sum = np.zeros(len(JOINTS))
@@ -277,7 +282,10 @@ class Acc:
                 self.mahal.append(m2)
         self.cov_bad += int((present & ~np.isfinite(C[..., 0, 0])).sum())
         self.wall_ms += wall_ms
-        self.server_ms += float((resp.get("timing_ms") or {}).get("total", float("nan")))
+        timing = resp.get("timing_ms") or {}
+        self.server_ms += float(timing.get("total", float("nan")))
+        for stage, ms in timing.items():
+            self.stage_ms[stage] = self.stage_ms.get(stage, 0.0) + float(ms)
         self.frames += T
         self.requests += 1
         for w in resp.get("warnings", []) or []:
@@ -312,6 +320,7 @@ class Acc:
             },
             "ms_per_frame_wall": self.wall_ms / self.frames,
             "ms_per_frame_server_total": self.server_ms / self.frames,
+            "ms_per_frame_server_stage": {k: v / self.frames for k, v in sorted(self.stage_ms.items())},
             "error_count": len(self.errors),
             "errors": self.errors[:10],
             "warnings": self.warnings,
@@ -341,9 +350,13 @@ def main() -> int:
     ap.add_argument("--url", help="use a running server instead of starting one")
     ap.add_argument("--bin", type=Path, default=REPO / "target/release/upose3d")
     ap.add_argument("--models", type=Path, default=REPO / "models")
+    ap.add_argument("--sigma-px", type=float, default=None,
+                    help="send this sigma with every keypoint (default: none, as the benchmark is defined)")
+    ap.add_argument("--compiler-stride", type=int, default=None, help="the server's --compiler-stride")
     ap.add_argument("--methods", default="dlt,ransac,mle,upose3d,mle+accel,upose3d+accel",
                     help="comma-separated; X+accel runs X once per --acceleration-sd")
-    ap.add_argument("--acceleration-sd", default="10", help="comma-separated, mm per frame^2 (10 fps)")
+    ap.add_argument("--acceleration-sd", default="auto",
+                    help="comma-separated: auto (the prior from each clip) or mm per frame^2 (10 fps)")
     ap.add_argument("--every", type=int, default=1, help="keep every N-th window (counted over all sequences)")
     ap.add_argument("--offset", type=int, default=0, help="which of the N (0..N-1)")
     ap.add_argument("--sequences", type=int, default=None, help="only the first K sequences (file order)")
@@ -369,7 +382,7 @@ def main() -> int:
     windows = select_windows(data, sequences, args.every, args.offset)
     if args.max_windows is not None:
         windows = windows[: args.max_windows]
-    accel = [float(s) for s in args.acceleration_sd.split(",") if s.strip()]
+    accel = [s.strip() if s.strip() == "auto" else float(s) for s in args.acceleration_sd.split(",") if s.strip()]
     runs = method_runs([m.strip() for m in args.methods.split(",") if m.strip()], accel)
 
     cams_by_subject = {}
@@ -382,7 +395,9 @@ def main() -> int:
     else:
         os.environ["UPOSE3D_INTRA_THREADS"] = "1"  # start_server passes os.environ on
         tmp = tempfile.TemporaryDirectory(prefix="upose3d-h36m-")
-        proc, base, _log, server_cmd = start_server(args.bin, args.models, Path(tmp.name), args.rayon_threads)
+        extra = ("--compiler-stride", str(args.compiler_stride)) if args.compiler_stride else ()
+        proc, base, _log, server_cmd = start_server(args.bin, args.models, Path(tmp.name), args.rayon_threads,
+                                                    extra_args=extra)
         http = Http(base)
     accs = {label: Acc() for label, _ in runs}
     started = time.time()
@@ -415,9 +430,9 @@ def main() -> int:
                 check["gt_reprojection_median_px"][subject] = float(np.median(e))
             if wi == 0:
                 for _, options in runs:
-                    http.call("POST", "/v1/triangulate", json.dumps(build_request(cams, und, options)).encode())
+                    http.call("POST", "/v1/triangulate", json.dumps(build_request(cams, und, options, args.sigma_px)).encode())
             for label, options in runs:
-                body = json.dumps(build_request(cams, und, options)).encode()
+                body = json.dumps(build_request(cams, und, options, args.sigma_px)).encode()
                 status, doc, _, ms = http.call("POST", "/v1/triangulate", body)
                 if status != 200 or not isinstance(doc, dict):
                     accs[label].errors.append(f"{seq}@{f0}: HTTP {status}: {str(doc)[:300]}")
@@ -469,6 +484,7 @@ def main() -> int:
             "chi2_threshold_3dof_95": CHI2_3DOF_95,
             "views": N_VIEWS,
             "scores_sent": False,
+            "sigma_sent_px": args.sigma_px,
             "cameras": "pinhole, mm, keypoints undistorted with the H36M model (Newton, 1e-9 px)",
         },
         "runs": {label: options for label, options in runs},

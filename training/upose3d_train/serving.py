@@ -24,10 +24,11 @@ LISTEN_PATTERN = re.compile(r"listening on (http://\S+)")
 DEFAULT_START_SECONDS = 120.0
 
 
-def start_server(binary: Path, models: Path, data_dir: Path, rayon_threads: int, seconds: float = DEFAULT_START_SECONDS):
+def start_server(binary: Path, models: Path, data_dir: Path, rayon_threads: int, seconds: float = DEFAULT_START_SECONDS,
+                 extra_args: tuple[str, ...] = ()):
     """``(process, base_url, log_lines, command)``; raises if the server exits or stays silent."""
     env = dict(os.environ, RAYON_NUM_THREADS=str(rayon_threads))
-    cmd = [str(binary), "serve", "--port", "0", "--models", str(models), "--data-dir", str(data_dir)]
+    cmd = [str(binary), "serve", "--port", "0", "--models", str(models), "--data-dir", str(data_dir), *extra_args]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=paths.REPO_ROOT)
     lines: queue.Queue[str] = queue.Queue()
     log: list[str] = []

@@ -9,6 +9,7 @@
 
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
+use super::prior::{clip_prior, ClipPrior};
 use super::{
     discounted_views, estimate_of, joint_terms, CompilerBranch, JointLikelihood, MleEstimate,
     ViewKeypoints,
@@ -16,11 +17,20 @@ use super::{
 use crate::camera::Camera;
 use crate::density::ResidualModel;
 
+/// How strong the prior on accelerations is.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum AccelerationPrior {
+    /// Standard deviation of a joint's acceleration per axis, rig units per frame².
+    Fixed(f64),
+    /// Estimated from the clip per joint (`prior::clip_prior`): the evidence of the
+    /// per-frame estimates.
+    FromClip,
+}
+
 /// Settings of the temporal refinement.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TemporalParams {
-    /// Standard deviation of a joint's acceleration per axis, rig units per frame².
-    pub acceleration_sd: f64,
+    pub prior: AccelerationPrior,
     pub max_iterations: usize,
     /// Stop when the largest step of any frame falls below this (rig units).
     pub tolerance: f64,
@@ -113,8 +123,28 @@ impl Trajectory<'_> {
     }
 }
 
+/// The acceleration sd each joint is refined with (`None`: left per frame), and the
+/// clip's estimate when the prior comes from the clip.
+fn joint_priors(
+    estimates: &[Vec<Option<MleEstimate>>],
+    prior: AccelerationPrior,
+) -> (Vec<Option<f64>>, Option<ClipPrior>) {
+    let joints = estimates.first().map_or(0, Vec::len);
+    match prior {
+        AccelerationPrior::Fixed(sd) if sd.is_finite() && sd > 0.0 => {
+            (vec![Some(sd); joints], None)
+        }
+        AccelerationPrior::Fixed(_) => (vec![None; joints], None),
+        AccelerationPrior::FromClip => match clip_prior(estimates) {
+            Some(fit) => (fit.acceleration_sd.clone(), Some(fit)),
+            None => (vec![None; joints], None),
+        },
+    }
+}
+
 /// Refines every joint's trajectory over the clip in place (frames × joints of
-/// `estimates`, as `mle_clip` returns them).
+/// `estimates`, as `mle_clip` returns them); with a prior from the clip, returns
+/// what the clip said.
 pub fn refine_trajectories(
     cameras: &[Camera],
     frames: &[Vec<ViewKeypoints>],
@@ -122,20 +152,24 @@ pub fn refine_trajectories(
     compiler: Option<&CompilerBranch<'_>>,
     estimates: &mut [Vec<Option<MleEstimate>>],
     params: &TemporalParams,
-) {
+) -> Option<ClipPrior> {
     use rayon::prelude::*;
-    let joints = estimates.first().map_or(0, Vec::len);
-    if frames.len() < MIN_FRAMES
-        || !(params.acceleration_sd.is_finite() && params.acceleration_sd > 0.0)
-    {
-        return;
+    if frames.len() < MIN_FRAMES {
+        return None;
     }
-    let refined: Vec<Vec<(usize, MleEstimate, usize)>> = (0..joints)
-        .into_par_iter()
-        .map(|joint| {
+    let (sds, fit) = joint_priors(estimates, params.prior);
+    let refined: Vec<Vec<(usize, MleEstimate, usize)>> = sds
+        .par_iter()
+        .enumerate()
+        .map(|(joint, sd)| {
+            let Some(sd) = *sd else { return Vec::new() };
             let column: Vec<Option<&MleEstimate>> =
                 estimates.iter().map(|f| f[joint].as_ref()).collect();
-            refine_joint(cameras, frames, model, compiler, &column, joint, params)
+            let fixed = TemporalParams {
+                prior: AccelerationPrior::Fixed(sd),
+                ..*params
+            };
+            refine_joint(cameras, frames, model, compiler, &column, joint, &fixed)
         })
         .collect();
     for (joint, frames) in refined.into_iter().enumerate() {
@@ -147,9 +181,10 @@ pub fn refine_trajectories(
             }
         }
     }
+    fit
 }
 
-/// One joint: the span from its first to its last per-frame estimate.
+/// One joint with a fixed prior: the span from its first to its last per-frame estimate.
 fn refine_joint(
     cameras: &[Camera],
     frames: &[Vec<ViewKeypoints>],
@@ -159,6 +194,9 @@ fn refine_joint(
     joint: usize,
     params: &TemporalParams,
 ) -> Vec<(usize, MleEstimate, usize)> {
+    let AccelerationPrior::Fixed(acceleration_sd) = params.prior else {
+        return Vec::new();
+    };
     let (Some(first), Some(last)) = (
         column.iter().position(Option::is_some),
         column.iter().rposition(Option::is_some),
@@ -189,7 +227,7 @@ fn refine_joint(
                 })
             })
             .collect(),
-        inverse_variance: params.acceleration_sd.powi(-2),
+        inverse_variance: acceleration_sd.powi(-2),
     };
     let mut x = initial_trajectory(&span, column);
     let mut iterations = 0;
@@ -294,7 +332,7 @@ mod tests {
 
     fn params() -> TemporalParams {
         TemporalParams {
-            acceleration_sd: 0.01,
+            prior: AccelerationPrior::Fixed(0.01),
             max_iterations: 30,
             tolerance: 1e-9,
         }
