@@ -61,6 +61,10 @@ pub struct ServeConfig {
     /// at window-length times the compute).
     #[arg(long, env = "UPOSE3D_COMPILER_STRIDE", value_parser = clap::value_parser!(u64).range(1..))]
     pub compiler_stride: Option<u64>,
+    /// Most source views in each of the compiler's point clouds (default 5: the
+    /// rig sizes it is trained on; larger rigs keep its work linear in the views).
+    #[arg(long, env = "UPOSE3D_COMPILER_MAX_SOURCES", value_parser = clap::value_parser!(u64).range(1..))]
+    pub compiler_max_sources: Option<u64>,
     /// Log format.
     #[arg(long, env = "UPOSE3D_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,

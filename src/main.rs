@@ -102,6 +102,9 @@ struct EvalArgs {
     /// Frames between the compiler's windows (default: its window length).
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     compiler_stride: Option<u64>,
+    /// Most source views per compiler point cloud (default 5).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    compiler_max_sources: Option<u64>,
     #[arg(long, default_value = "models")]
     models: PathBuf,
     #[arg(long, env = "UPOSE3D_ORT_LIB")]
@@ -204,7 +207,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         args.ort_lib.as_deref(),
         args.intra_threads,
         (None, None),
-        None,
+        (None, None),
     )?;
     let blazepose = pipeline.blazepose().flatten().cloned().with_context(|| {
         format!(
@@ -319,7 +322,7 @@ fn offline_pipeline(
     ort_lib: Option<&std::path::Path>,
     intra_threads: usize,
     (sigma_scale, covariance_scale): (Option<f64>, Option<f64>),
-    stride: Option<u64>,
+    (stride, max_sources): (Option<u64>, Option<u64>),
 ) -> anyhow::Result<Pipeline> {
     let library = locate_ort_library(ort_lib)?;
     let environment = init_ort(&library)?;
@@ -336,7 +339,7 @@ fn offline_pipeline(
         compiler.fusion.sigma_scale = sigma_scale.unwrap_or(compiler.fusion.sigma_scale);
         compiler.fusion.covariance_scale =
             covariance_scale.unwrap_or(compiler.fusion.covariance_scale);
-        compiler.stride = stride.map_or(compiler.stride, |s| s as usize);
+        compiler.set_layout(stride, max_sources);
     }
     Ok(Pipeline::with_models(models))
 }
@@ -380,7 +383,7 @@ async fn eval(args: EvalArgs) -> anyhow::Result<()> {
         args.ort_lib.as_deref(),
         args.intra_threads,
         (args.compiler_sigma_scale, args.compiler_covariance_scale),
-        args.compiler_stride,
+        (args.compiler_stride, args.compiler_max_sources),
     )?;
     let config = EvalConfig {
         main_set: args.set.clone(),

@@ -120,13 +120,13 @@ fn spawn_model_loader(
         intra_threads: config.intra_threads,
         pool_size: config.pool_size,
     };
-    let stride = config.compiler_stride;
+    let (stride, max_sources) = (config.compiler_stride, config.compiler_max_sources);
     tokio::spawn(async move {
         let loaded = tokio::task::spawn_blocking(move || {
             let registry = ModelRegistry::load_dirs(&environment, &dirs, &options)?;
             let mut models = Models::from_registry(&registry)?;
-            if let (Some(compiler), Some(stride)) = (models.compiler.as_mut(), stride) {
-                compiler.stride = stride as usize;
+            if let Some(compiler) = models.compiler.as_mut() {
+                compiler.set_layout(stride, max_sources);
             }
             Ok::<_, ServerError>(LoadedModels { registry, models })
         })
@@ -139,7 +139,7 @@ fn spawn_model_loader(
                 );
                 let stages = &models.models;
                 if let Some(compiler) = &stages.compiler {
-                    tracing::info!(model = %compiler.model.name, window = compiler.window, stride = compiler.stride, "pose compiler ready");
+                    tracing::info!(model = %compiler.model.name, window = compiler.window, stride = compiler.stride, max_sources = compiler.max_sources, "pose compiler ready");
                 }
                 if let Some(bp) = &stages.blazepose {
                     tracing::info!(

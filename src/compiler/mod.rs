@@ -18,10 +18,14 @@ use crate::camera::Camera;
 use crate::density::{DensityError, ResidualModel};
 use crate::models::{KindDetails, LoadedModel, ModelError, ModelKind, ModelRegistry};
 use crate::triangulate::mle::{CompilerKeypoint, ViewKeypoints};
-use crate::triangulate::{build_point_clouds, TriangulateError, POINT_FEATURES};
+use crate::triangulate::{build_point_clouds_from, TriangulateError, POINT_FEATURES};
 
 /// Most windows (× reference views) sent to the model in one inference.
 pub const MAX_BATCH: usize = 256;
+/// Default most source views per point cloud: the compiler is trained on rigs of 2
+/// to 6 views (clouds of at most 6 points), and larger rigs keep its work linear in
+/// the views ([`cloud_sources`](crate::triangulate::cloud_sources)).
+pub const DEFAULT_MAX_SOURCES: usize = 5;
 
 #[derive(Debug, Error)]
 pub enum CompilerError {
@@ -49,6 +53,8 @@ pub struct Compiler {
     /// Frames between the starts of consecutive windows ([`window_plan`]); the
     /// window's length by default: every frame refined once.
     pub stride: usize,
+    /// Most source views per point cloud ([`DEFAULT_MAX_SOURCES`]).
+    pub max_sources: usize,
 }
 
 /// `[frame][view][request joint]`: `(mu′, sigma′)` in undistorted pixels of the view.
@@ -96,11 +102,20 @@ impl Compiler {
         Ok(Self {
             window: *window,
             stride: (*window).max(1),
+            max_sources: DEFAULT_MAX_SOURCES,
             joints: model.metadata.joint_names.clone(),
             density,
             fusion,
             model,
         })
+    }
+
+    /// Overrides the window stride and the most source views per cloud (the
+    /// server's and the CLI's `--compiler-stride`, `--compiler-max-sources`).
+    pub fn set_layout(&mut self, stride: Option<u64>, max_sources: Option<u64>) {
+        let size = |v: u64| usize::try_from(v).unwrap_or(usize::MAX).max(1);
+        self.stride = stride.map_or(self.stride, size);
+        self.max_sources = max_sources.map_or(self.max_sources, size);
     }
 
     /// For each compiler joint, the index of the request joint of the same name.
@@ -137,10 +152,11 @@ impl Compiler {
             let clouds = starts
                 .iter()
                 .map(|&start| {
-                    build_point_clouds(
+                    build_point_clouds_from(
                         cameras,
                         &self.window_keypoints(frames, start, &map, false),
                         &self.window_keypoints(frames, start, &map, true),
+                        self.max_sources,
                     )
                 })
                 .collect::<Result<Vec<_>, _>>()?;

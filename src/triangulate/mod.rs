@@ -25,8 +25,8 @@ use crate::camera::{Camera, CameraError};
 pub use dlt::{triangulate_dlt, DltParams, DEFAULT_MIN_SINGULAR_VALUE_RATIO};
 pub use exclusion::{triangulate_exclusion, ExclusionParams, DEFAULT_EXCLUSION_THRESHOLD_PX};
 pub use pointcloud::{
-    build_point_clouds, PointClouds, FEATURE_COUNT, MAX_POINT_CLOUD_VALUES, MIN_BOX_SCALE_PX,
-    POINT_FEATURES,
+    build_point_clouds, build_point_clouds_from, cloud_sources, PointClouds, FEATURE_COUNT,
+    MAX_POINT_CLOUD_VALUES, MIN_BOX_SCALE_PX, POINT_FEATURES,
 };
 pub use ransac::{triangulate_ransac, RansacParams};
 

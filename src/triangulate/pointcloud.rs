@@ -73,7 +73,7 @@ struct NormalizationBox {
     scale: f64,
 }
 
-/// Builds the point clouds of a window.
+/// Builds the point clouds of a window, every other view a source of every cloud.
 ///
 /// `keypoints[t][v][k]` is view v's raw-pixel keypoint of joint k at frame t (or
 /// `None`), `sigma[t][v][k]` its raw-pixel standard deviation; views in camera order.
@@ -81,6 +81,37 @@ pub fn build_point_clouds(
     cameras: &[Camera],
     keypoints: &[Vec<Vec<Option<[f64; 2]>>>],
     sigma: &[Vec<Vec<Option<[f64; 2]>>>],
+) -> Result<PointClouds, TriangulateError> {
+    build_point_clouds_from(cameras, keypoints, sigma, usize::MAX)
+}
+
+/// The source views of reference view `i`'s clouds, at most `max_sources`, in
+/// camera order: all others when they are that few, else the ones whose optical
+/// axes make the largest angle (by its sine) with `i`'s, whose epipolar lines cross
+/// `i`'s viewing ray most steeply and so place the joint best (ties: camera order).
+pub fn cloud_sources(cameras: &[Camera], i: usize, max_sources: usize) -> Vec<usize> {
+    let axis = |c: &Camera| c.rotation_camera_from_world().row(2).transpose();
+    let reference = axis(&cameras[i]);
+    let mut others: Vec<(usize, f64)> = (0..cameras.len())
+        .filter(|&j| j != i)
+        .map(|j| (j, reference.cross(&axis(&cameras[j])).norm()))
+        .collect();
+    if others.len() > max_sources {
+        others.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+        others.truncate(max_sources);
+        others.sort_by_key(|&(j, _)| j);
+    }
+    others.into_iter().map(|(j, _)| j).collect()
+}
+
+/// Builds the point clouds of a window with at most `max_sources` source views per
+/// reference view ([`cloud_sources`]): clouds of `min(V, max_sources + 1)` points,
+/// so the compiler's work grows linearly with the views, not as `V · (V − 1)`.
+pub fn build_point_clouds_from(
+    cameras: &[Camera],
+    keypoints: &[Vec<Vec<Option<[f64; 2]>>>],
+    sigma: &[Vec<Vec<Option<[f64; 2]>>>],
+    max_sources: usize,
 ) -> Result<PointClouds, TriangulateError> {
     let (frames, views, joints) = window_shape(cameras, keypoints, sigma)?;
     let valid = valid_keypoints(cameras, keypoints, sigma);
@@ -95,16 +126,19 @@ pub fn build_point_clouds(
         })
         .collect();
 
-    let mut points = Array5::<f32>::zeros((views, frames, joints, views, FEATURE_COUNT));
-    let mut mask = Array4::<f32>::zeros((views, frames, joints, views));
+    let cloud_size = views.min(max_sources.saturating_add(1));
+    let mut points = Array5::<f32>::zeros((views, frames, joints, cloud_size, FEATURE_COUNT));
+    let mut mask = Array4::<f32>::zeros((views, frames, joints, cloud_size));
     for i in 0..views {
+        let sources: Vec<usize> = std::iter::once(i)
+            .chain(cloud_sources(cameras, i, cloud_size - 1))
+            .collect();
         for t in 0..frames {
             for k in 0..joints {
                 let Some(reference) = valid[t][i][k] else {
                     continue;
                 };
-                let sources = std::iter::once(i).chain((0..views).filter(|&j| j != i));
-                for (n, j) in sources.enumerate() {
+                for (n, &j) in sources.iter().enumerate() {
                     let Some(point) = cloud_point(&valid[t][j][k], &reference, i, j, &fundamentals)
                     else {
                         continue;
@@ -350,6 +384,68 @@ mod tests {
             let px = clouds.pixel_from_normalized(i, [0.0, 0.0]).unwrap();
             assert_eq!(px, clouds.centre[i]);
         }
+    }
+
+    /// One frame of every camera's exact projection of `joints`, sigma 2 px.
+    #[allow(clippy::type_complexity)]
+    fn exact_window(
+        cameras: &[Camera],
+        joints: &[Vector3<f64>],
+    ) -> (
+        Vec<Vec<Vec<Option<[f64; 2]>>>>,
+        Vec<Vec<Vec<Option<[f64; 2]>>>>,
+    ) {
+        let frame: Vec<Vec<Option<[f64; 2]>>> = cameras
+            .iter()
+            .map(|c| {
+                joints
+                    .iter()
+                    .map(|p| Some(c.project(p).unwrap().into()))
+                    .collect()
+            })
+            .collect();
+        let sigma = vec![vec![Some([2.0, 2.0]); joints.len()]; cameras.len()];
+        (vec![frame], vec![sigma])
+    }
+
+    #[test]
+    fn a_capped_cloud_keeps_the_steepest_views_and_their_exact_points() {
+        let cameras = test_rig(9);
+        let joints = [Vector3::new(0.1, 0.0, 0.3), Vector3::new(-0.2, 0.1, 0.1)];
+        let (keypoints, sigma) = exact_window(&cameras, &joints);
+        let all = build_point_clouds(&cameras, &keypoints, &sigma).unwrap();
+        let capped = build_point_clouds_from(&cameras, &keypoints, &sigma, 3).unwrap();
+        assert_eq!(capped.points.shape(), &[9, 1, 2, 4, FEATURE_COUNT]);
+        assert_eq!(capped.centre, all.centre);
+        for i in 0..cameras.len() {
+            let sources = cloud_sources(&cameras, i, 3);
+            assert_eq!(sources.len(), 3);
+            assert!(!sources.contains(&i) && sources.windows(2).all(|w| w[0] < w[1]));
+            // No left-out view makes a steeper angle with the reference than a kept one.
+            let axis = |c: &Camera| c.rotation_camera_from_world().row(2).transpose();
+            let sine = |j: usize| axis(&cameras[i]).cross(&axis(&cameras[j])).norm();
+            let weakest_kept = sources
+                .iter()
+                .map(|&j| sine(j))
+                .fold(f64::INFINITY, f64::min);
+            for j in (0..cameras.len()).filter(|j| *j != i && !sources.contains(j)) {
+                assert!(sine(j) <= weakest_kept + 1e-12, "view {i}: {j} left out");
+            }
+            // Each kept point is the uncapped cloud's point from the same view.
+            let position = |j: usize| if j < i { j + 1 } else { j };
+            for (n, &j) in std::iter::once(&i).chain(&sources).enumerate() {
+                let from = if n == 0 { 0 } else { position(j) };
+                for f in 0..FEATURE_COUNT {
+                    assert_eq!(
+                        capped.points[[i, 0, 1, n, f]],
+                        all.points[[i, 0, 1, from, f]]
+                    );
+                }
+            }
+        }
+        // A cap at or above the other views changes nothing.
+        let same = build_point_clouds_from(&cameras, &keypoints, &sigma, 8).unwrap();
+        assert_eq!(same, all);
     }
 
     #[test]

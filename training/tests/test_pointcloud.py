@@ -47,6 +47,25 @@ def test_perfect_point_projects_onto_itself(rng):
         assert np.allclose(pc.to_pixels(i, xy[i, :, :, 0]), und, atol=1e-9)
 
 
+def test_capped_clouds_keep_the_steepest_views_unchanged(rng):
+    cams = rig(rng, n_views=9)
+    _, kp, sigma = perfect_observations(rng, cams)
+    full = P.build_point_clouds(cams, kp, sigma)
+    capped = P.build_point_clouds(cams, kp, sigma, max_sources=3)
+    assert capped.points.shape == full.points.shape[:3] + (4, P.NUM_FEATURES)
+    for i in range(len(cams)):
+        kept = P.cloud_sources(cams, i, 3)
+        others = [j for j in range(len(cams)) if j != i]
+        sine = {j: np.linalg.norm(np.cross(cams[i].R[2], cams[j].R[2])) for j in others}
+        assert len(kept) == 3 and kept == sorted(kept) and i not in kept
+        assert min(sine[j] for j in kept) >= max(sine[j] for j in others if j not in kept) - 1e-12
+        columns = [0] + [others.index(j) + 1 for j in kept]
+        assert np.array_equal(capped.points[i], full.points[i][:, :, columns])
+        assert np.array_equal(capped.mask[i], full.mask[i][:, :, columns])
+    same = P.build_point_clouds(cams, kp, sigma, max_sources=8)
+    assert np.array_equal(same.points, full.points)
+
+
 def test_features_sigma_and_reference_flag(rng):
     cams = rig(rng)
     _, kp, sigma = perfect_observations(rng, cams)

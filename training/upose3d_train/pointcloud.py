@@ -101,6 +101,19 @@ def epipolar_lines(F: np.ndarray, x: np.ndarray) -> np.ndarray:
     return x @ F[:, :2].T + F[:, 2]
 
 
+def cloud_sources(cameras: list[Camera], i: int, max_sources: int | None = None) -> list[int]:
+    """Step 6's source views of reference view i, in camera order: every other view, or
+    (capped) the ``max_sources`` whose optical axes make the largest angle with i's, by
+    the sine (ties: camera order)."""
+    others = [j for j in range(len(cameras)) if j != i]
+    if max_sources is None or len(others) <= max_sources:
+        return others
+    axis_i = cameras[i].R[2]
+    sine = {j: float(np.linalg.norm(np.cross(axis_i, cameras[j].R[2]))) for j in others}
+    kept = sorted(others, key=lambda j: (-sine[j], j))[:max_sources]
+    return sorted(kept)
+
+
 def _cloud_for_reference(
     i: int,
     cameras: list[Camera],
@@ -109,14 +122,15 @@ def _cloud_for_reference(
     valid: np.ndarray,
     centres: np.ndarray,
     scales: np.ndarray,
+    max_sources: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Steps 4-7 for reference view i: points (T, J, V, F) and mask (T, J, V)."""
+    """Steps 4-7 for reference view i: points (T, J, P, F) and mask (T, J, P), P = 1 + sources."""
     n_frames, n_views, n_joints = valid.shape
-    points = np.zeros((n_frames, n_joints, n_views, NUM_FEATURES))
-    mask = np.zeros((n_frames, n_joints, n_views))
+    others = cloud_sources(cameras, i, max_sources)
+    points = np.zeros((n_frames, n_joints, 1 + len(others), NUM_FEATURES))
+    mask = np.zeros((n_frames, n_joints, 1 + len(others)))
     ref_valid = valid[:, i]
     x_i = undistorted[:, i]
-    others = [j for j in range(n_views) if j != i]
     sources = [(0, i, x_i, ref_valid)]
     for n, j in enumerate(others, start=1):
         proj, ok = project_onto_lines(x_i, epipolar_lines(fundamental_matrix(cameras[i], cameras[j]), undistorted[:, j]))
@@ -136,10 +150,12 @@ def _cloud_for_reference(
     return points, mask
 
 
-def build_point_clouds(cameras: list[Camera], keypoints: np.ndarray, sigma: np.ndarray) -> PointClouds:
+def build_point_clouds(cameras: list[Camera], keypoints: np.ndarray, sigma: np.ndarray,
+                       max_sources: int | None = None) -> PointClouds:
     """The compiler input of docs/pointcloud.md for one window.
 
-    ``keypoints``, ``sigma``: (T, V, J, 2) raw pixels, NaN for null.
+    ``keypoints``, ``sigma``: (T, V, J, 2) raw pixels, NaN for null; ``max_sources``:
+    the cap of step 6 (none: every other view is a source).
     """
     keypoints = np.asarray(keypoints, dtype=np.float64)
     sigma = np.asarray(sigma, dtype=np.float64)
@@ -153,7 +169,8 @@ def build_point_clouds(cameras: list[Camera], keypoints: np.ndarray, sigma: np.n
     for v, cam in enumerate(cameras):
         centres[v], scales[v] = normalization_box(cam, undistorted[:, v], valid[:, v])
     safe_sigma = np.where(valid[..., None], sigma, 0.0)
-    per_view = [_cloud_for_reference(i, cameras, undistorted, safe_sigma, valid, centres, scales) for i in range(n_views)]
+    per_view = [_cloud_for_reference(i, cameras, undistorted, safe_sigma, valid, centres, scales, max_sources)
+                for i in range(n_views)]
     points = np.stack([p for p, _ in per_view])
     mask = np.stack([m for _, m in per_view])
     return PointClouds(points, mask, centres, scales, undistorted, valid)
