@@ -66,7 +66,7 @@ struct EvalArgs {
     /// The temporal methods' acceleration prior: `auto` (from each clip) or mm per
     /// frame² per axis.
     #[arg(long, default_value = "auto")]
-    acceleration_sd: upose3d::schema::AccelerationSd,
+    acceleration_sd: upose3d::schema::NumberOrAuto,
     /// Methods on the scaling sets.
     #[arg(
         long,

@@ -63,47 +63,47 @@ pub enum Solver {
     Lbfgs,
 }
 
-/// `options.acceleration_sd`: a number (rig units per frame²) or `"auto"`, the
-/// strength estimated from the clip itself (per joint, by the evidence of its
-/// per-frame estimates).
+/// An option that is a number, or `"auto"`: estimated from the request itself
+/// (`acceleration_sd`: the prior's strength per joint from the evidence of the
+/// per-frame estimates; `sigma_scale`: the image noise from the residuals).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub enum AccelerationSd {
-    PerFrameSquared(f64),
+pub enum NumberOrAuto {
+    Number(f64),
     Auto,
 }
 
 /// The word that asks for the prior from the clip.
 const AUTO: &str = "auto";
 
-impl Serialize for AccelerationSd {
+impl Serialize for NumberOrAuto {
     fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
         match self {
-            Self::PerFrameSquared(sd) => serializer.serialize_f64(*sd),
+            Self::Number(sd) => serializer.serialize_f64(*sd),
             Self::Auto => serializer.serialize_str(AUTO),
         }
     }
 }
 
-impl<'de> Deserialize<'de> for AccelerationSd {
+impl<'de> Deserialize<'de> for NumberOrAuto {
     fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
         struct Visitor;
         impl serde::de::Visitor<'_> for Visitor {
-            type Value = AccelerationSd;
+            type Value = NumberOrAuto;
             fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-                f.write_str("a number (rig units per frame²) or \"auto\"")
+                f.write_str("a number or \"auto\"")
             }
             fn visit_f64<E: serde::de::Error>(self, v: f64) -> Result<Self::Value, E> {
-                Ok(AccelerationSd::PerFrameSquared(v))
+                Ok(NumberOrAuto::Number(v))
             }
             fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<Self::Value, E> {
-                Ok(AccelerationSd::PerFrameSquared(v as f64))
+                Ok(NumberOrAuto::Number(v as f64))
             }
             fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<Self::Value, E> {
-                Ok(AccelerationSd::PerFrameSquared(v as f64))
+                Ok(NumberOrAuto::Number(v as f64))
             }
             fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Self::Value, E> {
                 if v == AUTO {
-                    Ok(AccelerationSd::Auto)
+                    Ok(NumberOrAuto::Auto)
                 } else {
                     Err(E::invalid_value(serde::de::Unexpected::Str(v), &self))
                 }
@@ -113,7 +113,7 @@ impl<'de> Deserialize<'de> for AccelerationSd {
     }
 }
 
-impl utoipa::PartialSchema for AccelerationSd {
+impl utoipa::PartialSchema for NumberOrAuto {
     fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
         use utoipa::openapi::schema::{ObjectBuilder, OneOfBuilder, SchemaType, Type};
         OneOfBuilder::new()
@@ -124,15 +124,15 @@ impl utoipa::PartialSchema for AccelerationSd {
                     .enum_values(Some([AUTO])),
             )
             .description(Some(
-                "Rig units per frame², or \"auto\": estimated from the clip per joint",
+                "A number, or \"auto\": estimated from the request itself",
             ))
             .into()
     }
 }
 
-impl utoipa::ToSchema for AccelerationSd {}
+impl utoipa::ToSchema for NumberOrAuto {}
 
-impl std::str::FromStr for AccelerationSd {
+impl std::str::FromStr for NumberOrAuto {
     type Err = String;
     /// `auto` or a positive number (command lines).
     fn from_str(s: &str) -> Result<Self, Self::Err> {
@@ -140,16 +140,16 @@ impl std::str::FromStr for AccelerationSd {
             return Ok(Self::Auto);
         }
         match s.parse::<f64>() {
-            Ok(sd) if sd.is_finite() && sd > 0.0 => Ok(Self::PerFrameSquared(sd)),
+            Ok(sd) if sd.is_finite() && sd > 0.0 => Ok(Self::Number(sd)),
             _ => Err(format!("{s:?}: expected \"auto\" or a positive number")),
         }
     }
 }
 
-impl std::fmt::Display for AccelerationSd {
+impl std::fmt::Display for NumberOrAuto {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            Self::PerFrameSquared(sd) => write!(f, "{sd}"),
+            Self::Number(sd) => write!(f, "{sd}"),
             Self::Auto => f.write_str(AUTO),
         }
     }
@@ -184,13 +184,19 @@ pub struct TriangulateOptions {
     /// units per frame²), or `"auto"`: the strength each joint's own motion in the
     /// clip supports; absent (and no `acceleration_sd_per_s2`): every frame on its own.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub acceleration_sd: Option<AccelerationSd>,
+    pub acceleration_sd: Option<NumberOrAuto>,
     /// The same prior in rig units per second², with `frame_rate`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub acceleration_sd_per_s2: Option<f64>,
     /// Frames per second of the clip (needed by `acceleration_sd_per_s2`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub frame_rate: Option<f64>,
+    /// `mle`, `upose3d`: every keypoint sigma of the image branch times this, or
+    /// `"auto"`: per joint from the clip's own reprojection residuals (a first,
+    /// Gaussian solve; the response's `sigma_scale`), for sigmas that are guesses
+    /// (from scores or the 5 px default). Default 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma_scale: Option<NumberOrAuto>,
 }
 
 /// One view of one frame: 2D keypoints in raw (distorted) image pixels.
@@ -265,6 +271,9 @@ pub struct TriangulateResponse {
     /// `acceleration_sd: "auto"`: the prior the clip supported.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub temporal_prior: Option<TemporalPriorOutput>,
+    /// `sigma_scale: "auto"`: per joint, the factor the clip's residuals put on its sigmas.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma_scale: Option<Vec<f64>>,
     /// Things the server noticed and worked around (never silently).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub warnings: Vec<String>,
@@ -324,13 +333,16 @@ pub struct PosesOptions {
     /// As in `/v1/triangulate`: trajectories over the request's frames with this
     /// acceleration standard deviation (rig units per frame²), or `"auto"`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub acceleration_sd: Option<AccelerationSd>,
+    pub acceleration_sd: Option<NumberOrAuto>,
     /// As in `/v1/triangulate`: the prior in rig units per second², with `frame_rate`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub acceleration_sd_per_s2: Option<f64>,
     /// Frames per second of the clip.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub frame_rate: Option<f64>,
+    /// As in `/v1/triangulate` (the 2D estimator's sigmas are calibrated: default 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma_scale: Option<NumberOrAuto>,
 }
 
 impl PosesOptions {
@@ -347,6 +359,7 @@ impl PosesOptions {
             acceleration_sd: self.acceleration_sd,
             acceleration_sd_per_s2: self.acceleration_sd_per_s2,
             frame_rate: self.frame_rate,
+            sigma_scale: self.sigma_scale,
         }
     }
 }
@@ -434,6 +447,9 @@ pub struct PosesResponse {
     /// `acceleration_sd: "auto"`: the prior the clip supported.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub temporal_prior: Option<TemporalPriorOutput>,
+    /// `sigma_scale: "auto"`: per joint, the factor the clip's residuals put on its sigmas.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma_scale: Option<Vec<f64>>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub warnings: Vec<String>,
     pub timing_ms: BTreeMap<String, f64>,

@@ -12,15 +12,15 @@ use upose3d::compiler::Compiler;
 use upose3d::models::{ModelRegistry, RegistryOptions};
 use upose3d::pipeline::{validate, Models, Pipeline};
 use upose3d::runtime::{init_ort, locate_ort_library};
-use upose3d::schema::{AccelerationSd, FrameInput, Method, TriangulateOptions, TriangulateRequest};
+use upose3d::schema::{FrameInput, Method, NumberOrAuto, TriangulateOptions, TriangulateRequest};
 
 /// The far-point failure: an answered joint this far from the truth (mm).
 const FAR_MM: f64 = 2000.0;
 /// The priors tried: the benchmark's former fixed one (mm per frame²) and the clip's own.
-const PRIORS: [Option<AccelerationSd>; 3] = [
+const PRIORS: [Option<NumberOrAuto>; 3] = [
     None,
-    Some(AccelerationSd::PerFrameSquared(3.0)),
-    Some(AccelerationSd::Auto),
+    Some(NumberOrAuto::Number(3.0)),
+    Some(NumberOrAuto::Auto),
 ];
 
 #[derive(Deserialize)]

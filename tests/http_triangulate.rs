@@ -195,6 +195,38 @@ async fn the_prior_comes_from_the_clip_or_per_second_with_a_frame_rate() {
 }
 
 #[tokio::test]
+async fn sigma_scale_scales_the_covariance_and_auto_reports_its_factors() {
+    let server = Server::start();
+    let mut body = request("mle");
+    let (status, plain) = post(&server, &body).await;
+    assert_eq!(status, 200, "{plain}");
+    assert!(plain.get("sigma_scale").is_none(), "{plain}");
+    body["options"]["sigma_scale"] = json!(2.0);
+    let (status, doubled) = post(&server, &body).await;
+    assert_eq!(status, 200, "{doubled}");
+    assert_points_within(&doubled, 1e-3);
+    // Exact observations: the covariance goes as sigma², 4 times larger.
+    for (a, b) in plain["frames"][0]["covariance"][0]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(doubled["frames"][0]["covariance"][0].as_array().unwrap())
+    {
+        let (a, b) = (a.as_f64().unwrap(), b.as_f64().unwrap());
+        assert!((b - 4.0 * a).abs() <= 1e-6 * a.abs().max(1e-12), "{a} -> {b}");
+    }
+    body["options"]["sigma_scale"] = json!("auto");
+    let (status, auto) = post(&server, &body).await;
+    assert_eq!(status, 200, "{auto}");
+    assert_eq!(auto["sigma_scale"].as_array().unwrap().len(), 3, "{auto}");
+    assert_points_within(&auto, 1e-3);
+    body["options"] = json!({"method": "dlt", "sigma_scale": 2.0});
+    let (status, out) = post(&server, &body).await;
+    assert_eq!(status, 422, "{out}");
+    assert_eq!(out["error"]["field"], "options.sigma_scale", "{out}");
+}
+
+#[tokio::test]
 async fn a_joint_seen_by_one_view_is_null() {
     let server = Server::start();
     let mut body = request("dlt");

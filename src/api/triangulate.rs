@@ -39,6 +39,7 @@ pub async fn triangulate(
         method,
         frames: solved.frames,
         temporal_prior: solved.temporal_prior,
+        sigma_scale: solved.sigma_scale,
         warnings: Vec::new(),
         timing_ms,
     }))

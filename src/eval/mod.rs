@@ -24,7 +24,7 @@ pub use run::{predict, EvalMethod, Predictions};
 pub use set::BenchSet;
 
 use crate::pipeline::Pipeline;
-use crate::schema::AccelerationSd;
+use crate::schema::NumberOrAuto;
 
 /// Errors of the benchmark harness.
 #[derive(Debug, thiserror::Error)]
@@ -74,7 +74,7 @@ pub struct EvalConfig {
     pub limit: Option<usize>,
     /// The temporal methods' acceleration prior: from each clip (`auto`), or a
     /// fixed sd in the set's units (mm) per frame² per axis.
-    pub acceleration_sd: AccelerationSd,
+    pub acceleration_sd: NumberOrAuto,
 }
 
 /// The fixed acceleration prior the benchmark used before the prior came from the
@@ -110,7 +110,7 @@ pub async fn evaluate_set(
     pipeline: &Pipeline,
     set: &BenchSet,
     methods: &[EvalMethod],
-    acceleration_sd: AccelerationSd,
+    acceleration_sd: NumberOrAuto,
     progress: &mut dyn FnMut(&BenchSet, EvalMethod, &Predictions),
 ) -> Result<SetReport, EvalError> {
     let window = window_of(pipeline, methods)?;

@@ -9,7 +9,7 @@ use serde::Serialize;
 use super::set::BenchSet;
 use super::EvalError;
 use crate::pipeline::{validate, Clip, Pipeline};
-use crate::schema::{AccelerationSd, Method};
+use crate::schema::{Method, NumberOrAuto};
 use crate::triangulate::{self, ExclusionParams, TriangulationParams};
 
 /// A method of the benchmark: the four `/v1/triangulate` methods and Pose2Sim's
@@ -96,7 +96,7 @@ pub async fn predict(
     set: &BenchSet,
     method: EvalMethod,
     window: usize,
-    acceleration_sd: AccelerationSd,
+    acceleration_sd: NumberOrAuto,
 ) -> Result<Predictions, EvalError> {
     let window = if method.temporal() {
         set.clip_frames()

@@ -22,6 +22,7 @@ pub const MAX_KEYPOINTS: usize = 4_000_000;
 pub const UNKNOWN_UNITS: &str = "unknown";
 
 /// The validated request: cameras in rig order and observations per frame in that order.
+#[derive(Clone)]
 pub struct Clip {
     pub cameras: Vec<Camera>,
     pub units: String,

@@ -124,11 +124,16 @@ impl Pipeline {
 
         let frames = clip_keypoints(&plan, &poses, keypoint_threshold, pose_threshold);
         warn_thin_frames(&plan, &poses, pose_threshold, &mut warnings);
-        let (frames_out, refined, temporal_prior) = if plan.cameras.len() < MIN_VIEWS {
+        let (frames_out, refined, temporal_prior, sigma_scale) = if plan.cameras.len() < MIN_VIEWS {
             warnings.push(
                 "fewer than 2 cameras with a usable image: 2D results only, 3D is null".into(),
             );
-            (null_frames(frames.len(), plan.joints.len()), None, None)
+            (
+                null_frames(frames.len(), plan.joints.len()),
+                None,
+                None,
+                None,
+            )
         } else {
             let clip = Clip {
                 cameras: plan.cameras.clone(),
@@ -144,9 +149,10 @@ impl Pipeline {
                 refined,
                 stages: solve_stages,
                 temporal_prior,
+                sigma_scale,
             } = solved;
             stages.extend(solve_stages);
-            (frames, refined, temporal_prior)
+            (frames, refined, temporal_prior, sigma_scale)
         };
         let views_2d = options
             .return_2d
@@ -160,6 +166,7 @@ impl Pipeline {
             frames: frames_out,
             views_2d,
             temporal_prior,
+            sigma_scale,
             warnings,
             timing_ms,
         };

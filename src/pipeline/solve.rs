@@ -12,13 +12,13 @@ use super::{Pipeline, StageTimes};
 use crate::compiler::RefinedClip;
 use crate::density::{ResidualModel, DEFAULT_STUDENT_DOF, RLE_LAPLACE_SCALE};
 use crate::schema::{
-    AccelerationSd, Density, FrameOutput, Method, TemporalPriorOutput, TriangulateOptions,
+    Density, FrameOutput, Method, NumberOrAuto, TemporalPriorOutput, TriangulateOptions,
 };
 use crate::triangulate::mle::{
     mle_clip, refine_trajectories, AccelerationPrior, CompilerBranch, MleEstimate, MleParams,
     TemporalParams,
 };
-use crate::triangulate::{self, RansacParams, TriangulationParams};
+use crate::triangulate::{self, noise, RansacParams, TriangulationParams};
 
 /// Default `max_sigma_3d` for `upose3d`, in millimetres (scaled to the rig's units),
 /// on the MLE's own covariance: the test runs on the calibrated covariance against
@@ -60,12 +60,15 @@ pub struct Solved {
     pub stages: StageTimes,
     /// `acceleration_sd: "auto"`: the prior the clip supported.
     pub temporal_prior: Option<TemporalPriorOutput>,
+    /// `sigma_scale: "auto"`: the per-joint factor on the image sigmas.
+    pub sigma_scale: Option<Vec<f64>>,
 }
 
-/// The solver's frames, and the clip's own prior when it was asked for.
+/// The solver's frames, and what the clip itself said when it was asked.
 struct SolverOutput {
     frames: Vec<FrameOutput>,
     temporal_prior: Option<TemporalPriorOutput>,
+    sigma_scale: Option<Vec<f64>>,
 }
 
 impl From<Vec<FrameOutput>> for SolverOutput {
@@ -73,6 +76,7 @@ impl From<Vec<FrameOutput>> for SolverOutput {
         SolverOutput {
             frames,
             temporal_prior: None,
+            sigma_scale: None,
         }
     }
 }
@@ -94,8 +98,7 @@ impl Pipeline {
         options: &TriangulateOptions,
     ) -> Result<(Clip, Solved), PipelineError> {
         let solve = solver_for(options)?;
-        let min_views = options.min_views.unwrap_or(triangulate::MIN_VIEWS);
-        let temporal = temporal_for(options, &clip.units, clip.frames.len())?;
+        let settings = settings_for(options, &clip)?;
         let mut stages = StageTimes::default();
 
         let refined = match solve {
@@ -134,10 +137,9 @@ impl Pipeline {
             let frames = run_solver(
                 &clip,
                 &solve,
-                min_views,
+                &settings,
                 compiler.as_ref(),
                 covariance_scale,
-                temporal.as_ref(),
             );
             (clip, refined.map(|(_, r)| r), frames)
         })
@@ -146,6 +148,7 @@ impl Pipeline {
         let SolverOutput {
             frames,
             temporal_prior,
+            sigma_scale,
         } = frames?;
         stages.push(solver_stage(options.method), started.elapsed());
         Ok((
@@ -155,6 +158,7 @@ impl Pipeline {
                 refined,
                 stages,
                 temporal_prior,
+                sigma_scale,
             },
         ))
     }
@@ -173,9 +177,85 @@ pub fn solve_without_compiler(
             "`upose3d` needs the compiler: use solve_clip",
         ));
     }
-    let min_views = options.min_views.unwrap_or(triangulate::MIN_VIEWS);
-    let temporal = temporal_for(options, &clip.units, clip.frames.len())?;
-    run_solver(clip, &solve, min_views, None, 1.0, temporal.as_ref()).map(|out| out.frames)
+    let settings = settings_for(options, clip)?;
+    run_solver(clip, &solve, &settings, None, 1.0).map(|out| out.frames)
+}
+
+/// What a request asks of the solver besides its method.
+struct SolveSettings {
+    min_views: usize,
+    temporal: Option<TemporalParams>,
+    sigma_scale: SigmaScale,
+}
+
+/// The factor on the image branch's sigmas.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum SigmaScale {
+    Fixed(f64),
+    /// Per joint from the clip's residuals (`triangulate::noise`).
+    FromClip,
+}
+
+fn settings_for(options: &TriangulateOptions, clip: &Clip) -> Result<SolveSettings, PipelineError> {
+    Ok(SolveSettings {
+        min_views: options.min_views.unwrap_or(triangulate::MIN_VIEWS),
+        temporal: temporal_for(options, &clip.units, clip.frames.len())?,
+        sigma_scale: sigma_scale_for(options)?,
+    })
+}
+
+/// `options.sigma_scale`, or its default 1. (`"auto"` is not the default: on
+/// h36m-dev it moves `mle` 1 % closer to the truth but shrinks the sigmas, as the
+/// detector's errors there are mostly consistent across views, a 3D offset that
+/// no reprojection residual shows, so its coverage falls; `upose3d` gets worse.)
+fn sigma_scale_for(options: &TriangulateOptions) -> Result<SigmaScale, PipelineError> {
+    let solver_with_sigma = matches!(options.method, Method::Mle | Method::Upose3d);
+    match options.sigma_scale {
+        Some(_) if !solver_with_sigma => Err(PipelineError::invalid(
+            "options.sigma_scale",
+            "applies to methods `mle` and `upose3d`",
+        )),
+        Some(NumberOrAuto::Auto) => Ok(SigmaScale::FromClip),
+        Some(NumberOrAuto::Number(v)) if v.is_finite() && v > 0.0 => Ok(SigmaScale::Fixed(v)),
+        Some(NumberOrAuto::Number(_)) => Err(PipelineError::invalid(
+            "options.sigma_scale",
+            "must be a positive number or \"auto\"",
+        )),
+        None => Ok(SigmaScale::Fixed(1.0)),
+    }
+}
+
+/// Per joint, the factor on the clip's sigmas its residuals support, from a
+/// Gaussian solve (`triangulate::noise`).
+fn noise_scales(clip: &Clip, min_views: usize) -> Vec<f64> {
+    let params = MleParams {
+        solver: clip.solver,
+        ..MleParams::for_units(&clip.units)
+    };
+    let gaussian = mle_clip(
+        &clip.cameras,
+        &clip.frames,
+        &ResidualModel::Gaussian,
+        None,
+        min_views,
+        &params,
+    );
+    noise::sigma_scales(&clip.frames, &gaussian)
+}
+
+/// The clip with its image sigmas scaled as asked (`None`: unchanged), and the
+/// per-joint factors when they came from the clip.
+fn scaled_clip(clip: &Clip, settings: &SolveSettings) -> (Option<Clip>, Option<Vec<f64>>) {
+    let joints = clip.joints.len();
+    let scales = match settings.sigma_scale {
+        SigmaScale::Fixed(scale) if scale == 1.0 => return (None, None),
+        SigmaScale::Fixed(scale) => vec![scale; joints],
+        SigmaScale::FromClip => noise_scales(clip, settings.min_views),
+    };
+    let mut scaled = clip.clone();
+    noise::scale_sigmas(&mut scaled.frames, &scales);
+    let reported = (settings.sigma_scale == SigmaScale::FromClip).then_some(scales);
+    (Some(scaled), reported)
 }
 
 /// The trajectory refinement `options.acceleration_sd` (or
@@ -231,11 +311,11 @@ fn acceleration_prior(
             "options.acceleration_sd_per_s2",
             "give `acceleration_sd` (per frame²) or `acceleration_sd_per_s2`, not both",
         )),
-        (Some(AccelerationSd::Auto), None) => Ok(Some(AccelerationPrior::FromClip)),
-        (Some(AccelerationSd::PerFrameSquared(sd)), None) if positive(sd) => {
+        (Some(NumberOrAuto::Auto), None) => Ok(Some(AccelerationPrior::FromClip)),
+        (Some(NumberOrAuto::Number(sd)), None) if positive(sd) => {
             Ok(Some(AccelerationPrior::Fixed(sd)))
         }
-        (Some(AccelerationSd::PerFrameSquared(_)), None) => Err(PipelineError::invalid(
+        (Some(NumberOrAuto::Number(_)), None) => Err(PipelineError::invalid(
             "options.acceleration_sd",
             "must be a positive number (rig units per frame²) or \"auto\"",
         )),
@@ -259,9 +339,9 @@ fn mle_estimates(
     clip: &Clip,
     image: &ResidualModel,
     compiler: Option<&CompilerBranch<'_>>,
-    min_views: usize,
-    temporal: Option<&TemporalParams>,
+    settings: &SolveSettings,
 ) -> (Vec<Vec<Option<MleEstimate>>>, Option<TemporalPriorOutput>) {
+    let min_views = settings.min_views;
     let params = MleParams {
         solver: clip.solver,
         ..MleParams::for_units(&clip.units)
@@ -274,7 +354,7 @@ fn mle_estimates(
         min_views,
         &params,
     );
-    let fit = temporal.and_then(|temporal| {
+    let fit = settings.temporal.as_ref().and_then(|temporal| {
         refine_trajectories(
             &clip.cameras,
             &clip.frames,
@@ -297,11 +377,11 @@ fn mle_estimates(
 fn run_solver(
     clip: &Clip,
     solve: &Solve,
-    min_views: usize,
+    settings: &SolveSettings,
     compiler: Option<&CompilerBranch<'_>>,
     covariance_scale: f64,
-    temporal: Option<&TemporalParams>,
 ) -> Result<SolverOutput, PipelineError> {
+    let min_views = settings.min_views;
     match solve {
         Solve::Native(method) => {
             let params = TriangulationParams {
@@ -323,13 +403,16 @@ fn run_solver(
         }
         Solve::Mle(model) => {
             let model = clip.image_density.as_ref().unwrap_or(model);
-            let (estimates, temporal_prior) = mle_estimates(clip, model, None, min_views, temporal);
+            let (scaled, sigma_scale) = scaled_clip(clip, settings);
+            let clip = scaled.as_ref().unwrap_or(clip);
+            let (estimates, temporal_prior) = mle_estimates(clip, model, None, settings);
             Ok(SolverOutput {
                 frames: estimates
                     .iter()
                     .map(|frame| mle_frame_output(&clip.cameras, frame))
                     .collect(),
                 temporal_prior,
+                sigma_scale,
             })
         }
         Solve::Upose3d { max_sigma_3d } => {
@@ -342,8 +425,9 @@ fn run_solver(
             let limit = max_sigma_3d.unwrap_or(
                 DEFAULT_MAX_SIGMA_3D_MM * covariance_scale.sqrt() / mm_per_unit(&clip.units),
             );
-            let (estimates, temporal_prior) =
-                mle_estimates(clip, &image, compiler, min_views, temporal);
+            let (scaled, sigma_scale) = scaled_clip(clip, settings);
+            let clip = scaled.as_ref().unwrap_or(clip);
+            let (estimates, temporal_prior) = mle_estimates(clip, &image, compiler, settings);
             let frames = estimates
                 .into_iter()
                 .map(|frame| {
@@ -363,6 +447,7 @@ fn run_solver(
             Ok(SolverOutput {
                 frames,
                 temporal_prior,
+                sigma_scale,
             })
         }
     }

@@ -6,6 +6,8 @@
 //! - [`triangulate_clip`]: the clip-level entry of `/v1/triangulate` (`dlt`, `ransac`),
 //!   parallel over frames × joints. A joint seen by fewer than two valid views, or whose
 //!   geometry is degenerate, is `None`, never a made-up point.
+//! - [`mle`]: the maximum-likelihood solve, its trajectories and their prior;
+//!   [`noise`]: the scale of a clip's image noise from its own residuals.
 //!
 //! Observation weights are inverse standard deviations in pixels (e.g. `1 / sigma` or a
 //! detector score, see [`weight_from_sigma`] and [`weight_from_score`]): the DLT scales
@@ -14,6 +16,7 @@
 mod dlt;
 mod exclusion;
 pub mod mle;
+pub mod noise;
 mod pointcloud;
 mod ransac;
 
@@ -489,6 +492,26 @@ mod tests {
         assert_eq!(weight_from_sigma([0.0, 2.0]), None);
         assert_eq!(weight_from_score(0.7), Some(0.7));
         assert_eq!(weight_from_score(1.5), None);
+    }
+
+    /// A deterministic standard normal stream (Box–Muller on a 64-bit LCG).
+    pub(crate) struct Normals(pub u64);
+
+    impl Normals {
+        pub fn uniform(&mut self) -> f64 {
+            self.0 = self
+                .0
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        }
+        pub fn next(&mut self) -> f64 {
+            let (u, v) = (self.uniform(), self.uniform());
+            (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
+        }
+        pub fn vector(&mut self) -> nalgebra::Vector3<f64> {
+            nalgebra::Vector3::new(self.next(), self.next(), self.next())
+        }
     }
 
     pub(crate) fn test_rig(count: usize) -> Vec<Camera> {

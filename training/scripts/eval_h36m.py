@@ -352,6 +352,8 @@ def main() -> int:
     ap.add_argument("--models", type=Path, default=REPO / "models")
     ap.add_argument("--sigma-px", type=float, default=None,
                     help="send this sigma with every keypoint (default: none, as the benchmark is defined)")
+    ap.add_argument("--sigma-scale", default=None,
+                    help="options.sigma_scale for mle and upose3d: auto or a number (default: the server's)")
     ap.add_argument("--compiler-stride", type=int, default=None, help="the server's --compiler-stride")
     ap.add_argument("--methods", default="dlt,ransac,mle,upose3d,mle+accel,upose3d+accel",
                     help="comma-separated; X+accel runs X once per --acceleration-sd")
@@ -384,6 +386,11 @@ def main() -> int:
         windows = windows[: args.max_windows]
     accel = [s.strip() if s.strip() == "auto" else float(s) for s in args.acceleration_sd.split(",") if s.strip()]
     runs = method_runs([m.strip() for m in args.methods.split(",") if m.strip()], accel)
+    if args.sigma_scale is not None:
+        value = args.sigma_scale if args.sigma_scale == "auto" else float(args.sigma_scale)
+        for _, options in runs:
+            if options["method"] in ("mle", "upose3d"):
+                options["sigma_scale"] = value
 
     cams_by_subject = {}
     check = {"undistort_max_residual_px": 0.0, "gt_reprojection_median_px": {}, "undistorted_outside_image": 0,

@@ -328,28 +328,9 @@ impl SymmetricBand {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::triangulate::tests::Normals;
     use crate::triangulate::JointEstimate;
     use nalgebra::DMatrix;
-
-    /// A deterministic standard normal stream (Box–Muller on a 64-bit LCG).
-    struct Normals(u64);
-
-    impl Normals {
-        fn uniform(&mut self) -> f64 {
-            self.0 = self
-                .0
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-        }
-        fn next(&mut self) -> f64 {
-            let (u, v) = (self.uniform(), self.uniform());
-            (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
-        }
-        fn vector(&mut self) -> Vector3<f64> {
-            Vector3::new(self.next(), self.next(), self.next())
-        }
-    }
 
     fn estimate(point: Vector3<f64>, variance: f64) -> MleEstimate {
         MleEstimate {
