@@ -213,7 +213,10 @@ async fn sigma_scale_scales_the_covariance_and_auto_reports_its_factors() {
         .zip(doubled["frames"][0]["covariance"][0].as_array().unwrap())
     {
         let (a, b) = (a.as_f64().unwrap(), b.as_f64().unwrap());
-        assert!((b - 4.0 * a).abs() <= 1e-6 * a.abs().max(1e-12), "{a} -> {b}");
+        assert!(
+            (b - 4.0 * a).abs() <= 1e-6 * a.abs().max(1e-12),
+            "{a} -> {b}"
+        );
     }
     body["options"]["sigma_scale"] = json!("auto");
     let (status, auto) = post(&server, &body).await;
