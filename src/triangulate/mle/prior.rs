@@ -6,8 +6,10 @@
 //! evidence of the clip (the trajectory integrated out; exact for this Gaussian
 //! model, with the prior improper only on straight-line motion) is maximized over
 //! one noise scale `s` for the whole clip (how far the solver's covariances are
-//! from the clip's real scatter) and one `σ` per joint (wrists move faster than
-//! hips). The refinement then minimizes its unscaled objective plus the prior, which
+//! from the clip's real scatter) and one `σ` shared by its joints. (A `σ` per joint
+//! was tried: on the 9-frame synthetic clips its estimates are too noisy, mle with
+//! it 12.3 mm against 9.8 shared; on h36m-dev's 27 frames the two tie, 51.2 and
+//! 51.4.) The refinement then minimizes its unscaled objective plus the prior, which
 //! is the scaled model's objective times `s`: it runs with `σ / √s`.
 //!
 //! The evidence needs one banded Cholesky factorization of the `3 × frames` system
@@ -20,8 +22,8 @@ use super::MleEstimate;
 
 /// Noise scales tried for the clip: `2^k` for these `k`.
 const NOISE_SCALE_LOG2: std::ops::RangeInclusive<i32> = -2..=4;
-/// The search for a joint's `σ` spans this many factors of 2 below the RMS of its
-/// observed second differences ...
+/// The search for `σ` spans this many factors of 2 below the median over joints of
+/// the RMS of their observed second differences ...
 const SIGMA_SEARCH_BELOW_LOG2: f64 = 8.0;
 /// ... and this many above.
 const SIGMA_SEARCH_ABOVE_LOG2: f64 = 2.0;
@@ -119,20 +121,6 @@ impl Track {
         quadratic + 3.0 * self.observed as f64 * noise_scale.ln() + log_det
             - accelerations * prior.ln()
     }
-
-    /// The `σ` of the least deviance at noise scale `s`, and that deviance.
-    fn best_sigma(&self, noise_scale: f64) -> (f64, f64) {
-        let centre = self.roughness.ln();
-        let ln2 = std::f64::consts::LN_2;
-        let (lo, hi) = (
-            centre - SIGMA_SEARCH_BELOW_LOG2 * ln2,
-            centre + SIGMA_SEARCH_ABOVE_LOG2 * ln2,
-        );
-        let best = golden_minimum(lo, hi, SIGMA_SEARCH_STEPS, |u| {
-            self.deviance(noise_scale, u.exp())
-        });
-        (best.0.exp(), best.1)
-    }
 }
 
 /// A per-frame estimate the evidence can use: its point and precision.
@@ -214,13 +202,14 @@ pub fn clip_prior(estimates: &[Vec<Option<MleEstimate>>]) -> Option<ClipPrior> {
         return None;
     }
     let scales: Vec<f64> = NOISE_SCALE_LOG2.map(|k| 2f64.powi(k)).collect();
-    // Per noise scale: every joint's best σ and deviance.
+    // Per noise scale: the best shared σ and every joint's deviance there.
     let fits: Vec<(f64, Vec<Option<(f64, f64)>>)> = scales
         .par_iter()
         .map(|&s| {
+            let shared = shared_sigma(&tracks, s);
             let per_joint: Vec<Option<(f64, f64)>> = tracks
                 .iter()
-                .map(|track| track.as_ref().map(|t| t.best_sigma(s)))
+                .map(|track| track.as_ref().map(|t| (shared, t.deviance(s, shared))))
                 .collect();
             let total = per_joint.iter().flatten().map(|(_, d)| d).sum::<f64>();
             (total, per_joint)
@@ -239,6 +228,26 @@ pub fn clip_prior(estimates: &[Vec<Option<MleEstimate>>]) -> Option<ClipPrior> {
             .map(|fit| fit.map(|(sigma, _)| sigma / noise_scale.sqrt()))
             .collect(),
     })
+}
+
+/// One σ for every joint: the least total deviance at noise scale `s`.
+fn shared_sigma(tracks: &[Option<Track>], noise_scale: f64) -> f64 {
+    let mut roughness: Vec<f64> = tracks.iter().flatten().map(|t| t.roughness).collect();
+    roughness.sort_by(f64::total_cmp);
+    let centre = roughness[roughness.len() / 2].ln();
+    let ln2 = std::f64::consts::LN_2;
+    let (lo, hi) = (
+        centre - SIGMA_SEARCH_BELOW_LOG2 * ln2,
+        centre + SIGMA_SEARCH_ABOVE_LOG2 * ln2,
+    );
+    let total = |u: f64| -> f64 {
+        tracks
+            .iter()
+            .flatten()
+            .map(|t| t.deviance(noise_scale, u.exp()))
+            .sum()
+    };
+    golden_minimum(lo, hi, SIGMA_SEARCH_STEPS, total).0.exp()
 }
 
 /// A symmetric matrix stored by its lower band: `rows[i][k]` is `A(i, i − k)`.

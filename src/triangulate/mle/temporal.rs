@@ -172,8 +172,13 @@ pub fn refine_trajectories(
             refine_joint(cameras, frames, model, compiler, &column, joint, &fixed)
         })
         .collect();
+    // The clip's scatter exceeds the solver's covariances by the noise scale: the
+    // refined covariances grow with it (never shrink: a smooth clip does not make a
+    // frame's own evidence stronger than its likelihood says).
+    let inflation = fit.as_ref().map_or(1.0, |f| f.noise_scale.max(1.0));
     for (joint, frames) in refined.into_iter().enumerate() {
-        for (t, estimate, views) in frames {
+        for (t, mut estimate, views) in frames {
+            estimate.covariance = estimate.covariance.map(|c| c * inflation);
             // A trajectory point that leaves fewer than two views undiscounted is not
             // credible (`mle_clip`): the frame keeps its per-frame answer.
             if super::enough_views(&estimate, views) {
