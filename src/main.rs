@@ -96,9 +96,13 @@ struct EvalArgs {
     /// every compiler sigma times this in the MLE. For fitting that file.
     #[arg(long)]
     compiler_sigma_scale: Option<f64>,
-    /// Override the loaded compiler's factor on the fused (`upose3d`) covariance.
+    /// Override the loaded compiler's factor on the fused (`upose3d`) covariance
+    /// (and on trajectories', unless the next is given).
     #[arg(long)]
     compiler_covariance_scale: Option<f64>,
+    /// Override the factor on the fused covariance of trajectories (`upose3d+temporal`).
+    #[arg(long)]
+    compiler_temporal_covariance_scale: Option<f64>,
     /// Frames between the compiler's windows (default: its window length).
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     compiler_stride: Option<u64>,
@@ -206,7 +210,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         &args.models,
         args.ort_lib.as_deref(),
         args.intra_threads,
-        (None, None),
+        (None, None, None),
         (None, None),
     )?;
     let blazepose = pipeline.blazepose().flatten().cloned().with_context(|| {
@@ -321,7 +325,7 @@ fn offline_pipeline(
     models: &std::path::Path,
     ort_lib: Option<&std::path::Path>,
     intra_threads: usize,
-    (sigma_scale, covariance_scale): (Option<f64>, Option<f64>),
+    (sigma_scale, covariance_scale, temporal_scale): (Option<f64>, Option<f64>, Option<f64>),
     (stride, max_sources): (Option<u64>, Option<u64>),
 ) -> anyhow::Result<Pipeline> {
     let library = locate_ort_library(ort_lib)?;
@@ -339,6 +343,9 @@ fn offline_pipeline(
         compiler.fusion.sigma_scale = sigma_scale.unwrap_or(compiler.fusion.sigma_scale);
         compiler.fusion.covariance_scale =
             covariance_scale.unwrap_or(compiler.fusion.covariance_scale);
+        compiler.fusion.temporal_covariance_scale = temporal_scale
+            .or(covariance_scale)
+            .unwrap_or(compiler.fusion.temporal_covariance_scale);
         compiler.set_layout(stride, max_sources);
     }
     Ok(Pipeline::with_models(models))
@@ -369,20 +376,28 @@ async fn eval(args: EvalArgs) -> anyhow::Result<()> {
         plot::init_font(args.font.as_deref())?;
     }
     let load_average_start = report::load_average();
-    for scale in [args.compiler_sigma_scale, args.compiler_covariance_scale]
+    for scale in [
+        args.compiler_sigma_scale,
+        args.compiler_covariance_scale,
+        args.compiler_temporal_covariance_scale,
+    ]
         .into_iter()
         .flatten()
     {
         anyhow::ensure!(
             scale.is_finite() && scale > 0.0,
-            "--compiler-sigma-scale and --compiler-covariance-scale take positive numbers"
+            "--compiler-sigma-scale and the covariance scales take positive numbers"
         );
     }
     let pipeline = offline_pipeline(
         &args.models,
         args.ort_lib.as_deref(),
         args.intra_threads,
-        (args.compiler_sigma_scale, args.compiler_covariance_scale),
+        (
+            args.compiler_sigma_scale,
+            args.compiler_covariance_scale,
+            args.compiler_temporal_covariance_scale,
+        ),
         (args.compiler_stride, args.compiler_max_sources),
     )?;
     let config = EvalConfig {

@@ -280,7 +280,7 @@ async fn unusable_views_are_left_out_with_a_warning_and_errors_name_the_field() 
             "frames[0].views[0].image",
         ),
         (
-            json!({"rig": RIG, "frames": [{"views": [json_view(1, &images[0])]}], "options": {"window": 9}}),
+            json!({"rig": RIG, "frames": [{"views": [json_view(1, &images[0])]}], "options": {"window": 3}}),
             "options.window",
         ),
         (

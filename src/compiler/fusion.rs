@@ -24,6 +24,11 @@ pub struct FusionCalibration {
     /// The fused (`upose3d`) covariance is multiplied by this.
     #[serde(default = "unit")]
     pub covariance_scale: f64,
+    /// The same for trajectories (`acceleration_sd`), whose prior adds temporal
+    /// evidence on top of what a multi-frame compiler already drew from the same
+    /// frames; absent: `covariance_scale`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub temporal_covariance_scale: Option<f64>,
     /// Where and how it was fitted (free text and figures, for the model card).
     #[serde(default)]
     pub fitted_on: serde_json::Value,
@@ -33,11 +38,12 @@ fn unit() -> f64 {
     1.0
 }
 
-/// The two factors of a calibration.
+/// The factors of a calibration.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Fusion {
     pub sigma_scale: f64,
     pub covariance_scale: f64,
+    pub temporal_covariance_scale: f64,
 }
 
 impl Default for Fusion {
@@ -45,6 +51,7 @@ impl Default for Fusion {
         Self {
             sigma_scale: 1.0,
             covariance_scale: 1.0,
+            temporal_covariance_scale: 1.0,
         }
     }
 }
@@ -76,9 +83,13 @@ pub fn calibration(model_path: &Path) -> Result<Fusion, String> {
             calibration.format
         ));
     }
+    let temporal = calibration
+        .temporal_covariance_scale
+        .unwrap_or(calibration.covariance_scale);
     for (name, value) in [
         ("compiler_sigma_scale", calibration.compiler_sigma_scale),
         ("covariance_scale", calibration.covariance_scale),
+        ("temporal_covariance_scale", temporal),
     ] {
         if !(value.is_finite() && value > 0.0) {
             return Err(format!(
@@ -90,6 +101,7 @@ pub fn calibration(model_path: &Path) -> Result<Fusion, String> {
     Ok(Fusion {
         sigma_scale: calibration.compiler_sigma_scale,
         covariance_scale: calibration.covariance_scale,
+        temporal_covariance_scale: temporal,
     })
 }
 
@@ -123,6 +135,15 @@ mod tests {
         );
         let read = calibration(&write(dir.path(), &both)).expect("valid");
         assert_eq!((read.sigma_scale, read.covariance_scale), (1.0, 4.0));
+        assert_eq!(read.temporal_covariance_scale, 4.0, "defaults to covariance_scale");
+        let path = write(
+            dir.path(),
+            &format!(
+                r#"{{"format": "{FUSION_FORMAT}", "compiler_sigma_scale": 1, "covariance_scale": 2, "temporal_covariance_scale": 5}}"#
+            ),
+        );
+        let read = calibration(&path).unwrap();
+        assert_eq!((read.covariance_scale, read.temporal_covariance_scale), (2.0, 5.0));
         for bad in [
             r#"{"format": "other", "compiler_sigma_scale": 2.5}"#.to_string(),
             format!(r#"{{"format": "{FUSION_FORMAT}", "compiler_sigma_scale": -1}}"#),

@@ -131,9 +131,13 @@ impl Pipeline {
                 model: &c.density,
                 sigma_scale: c.fusion.sigma_scale,
             });
-            let covariance_scale = refined
-                .as_ref()
-                .map_or(1.0, |(c, _)| c.fusion.covariance_scale);
+            let covariance_scale = refined.as_ref().map_or(1.0, |(c, _)| {
+                if settings.temporal.is_some() {
+                    c.fusion.temporal_covariance_scale
+                } else {
+                    c.fusion.covariance_scale
+                }
+            });
             let frames = run_solver(
                 &clip,
                 &solve,

@@ -35,7 +35,7 @@ OPSET = 17
 IR_VERSION = 9
 INPUT_NAMES = ("points", "mask")
 OUTPUT_NAMES = ("mu", "sigma")
-DEFAULT_NAME = "compiler-coco17-t1"
+DEFAULT_NAME = "compiler-coco17-t9"
 GENERATED_BY = "training/upose3d_train/export.py"
 #: Tolerance the Rust tests check ONNX outputs against the PyTorch outputs with.
 IO_TOLERANCE = 1e-4
