@@ -381,8 +381,8 @@ async fn eval(args: EvalArgs) -> anyhow::Result<()> {
         args.compiler_covariance_scale,
         args.compiler_temporal_covariance_scale,
     ]
-        .into_iter()
-        .flatten()
+    .into_iter()
+    .flatten()
     {
         anyhow::ensure!(
             scale.is_finite() && scale > 0.0,

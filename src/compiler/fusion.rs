@@ -135,7 +135,10 @@ mod tests {
         );
         let read = calibration(&write(dir.path(), &both)).expect("valid");
         assert_eq!((read.sigma_scale, read.covariance_scale), (1.0, 4.0));
-        assert_eq!(read.temporal_covariance_scale, 4.0, "defaults to covariance_scale");
+        assert_eq!(
+            read.temporal_covariance_scale, 4.0,
+            "defaults to covariance_scale"
+        );
         let path = write(
             dir.path(),
             &format!(
@@ -143,7 +146,10 @@ mod tests {
             ),
         );
         let read = calibration(&path).unwrap();
-        assert_eq!((read.covariance_scale, read.temporal_covariance_scale), (2.0, 5.0));
+        assert_eq!(
+            (read.covariance_scale, read.temporal_covariance_scale),
+            (2.0, 5.0)
+        );
         for bad in [
             r#"{"format": "other", "compiler_sigma_scale": 2.5}"#.to_string(),
             format!(r#"{{"format": "{FUSION_FORMAT}", "compiler_sigma_scale": -1}}"#),
