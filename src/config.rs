@@ -61,8 +61,8 @@ pub struct ServeConfig {
     /// at window-length times the compute).
     #[arg(long, env = "UPOSE3D_COMPILER_STRIDE", value_parser = clap::value_parser!(u64).range(1..))]
     pub compiler_stride: Option<u64>,
-    /// Most source views in each of the compiler's point clouds (default 7: rigs of
-    /// up to 8 views use every view; larger ones keep the work about linear).
+    /// Most source views in each of the compiler's point clouds (default 5: the rig
+    /// sizes it is trained on; larger rigs keep its work about linear in the views).
     #[arg(long, env = "UPOSE3D_COMPILER_MAX_SOURCES", value_parser = clap::value_parser!(u64).range(1..))]
     pub compiler_max_sources: Option<u64>,
     /// Log format.

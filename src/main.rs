@@ -106,7 +106,7 @@ struct EvalArgs {
     /// Frames between the compiler's windows (default: its window length).
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     compiler_stride: Option<u64>,
-    /// Most source views per compiler point cloud (default 7).
+    /// Most source views per compiler point cloud (default 5).
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     compiler_max_sources: Option<u64>,
     #[arg(long, default_value = "models")]

@@ -23,13 +23,13 @@ use crate::triangulate::{build_point_clouds_from, TriangulateError, POINT_FEATUR
 /// Most windows (× reference views) sent to the model in one inference.
 pub const MAX_BATCH: usize = 256;
 /// Default most source views per point cloud ([`cloud_sources`](crate::triangulate::cloud_sources)):
-/// rigs of up to 8 views are refined from every view, larger ones from 7 per
-/// reference view, so the work grows about linearly beyond 8 views instead of as
-/// `V · (V − 1)`. Measured with the shipped model on the 100-sample scaling sets
-/// (`upose3d eval --compiler-max-sources M`; MPJPE mm at 8 / 16 views, ms per frame
-/// at 16): all sources 10.8 / 8.3, 47 ms; 7: 10.8 / 7.8, 28 ms; 5: 13.0 / 7.8, 24 ms;
-/// 3: 11.8 / 7.6, 19 ms.
-pub const DEFAULT_MAX_SOURCES: usize = 7;
+/// clouds of at most 6 points, the rig sizes the compiler is trained on (2 to 6
+/// views), so the work grows about linearly with the views instead of as
+/// `V · (V − 1)`. Measured with the shipped T = 9 model on the 100-sample scaling
+/// sets (`upose3d eval --compiler-max-sources M`; MPJPE mm at 8 / 16 views, ms per
+/// frame at 4 → 16): 3: 6.2 / 3.5, 6.1 → 23.6; 5: 5.6 / 3.5, 6.3 → 32.7; 7: 5.7 / 3.7,
+/// 6.3 → 40.0 (mle: 9.8 / 5.5).
+pub const DEFAULT_MAX_SOURCES: usize = 5;
 
 #[derive(Debug, Error)]
 pub enum CompilerError {
