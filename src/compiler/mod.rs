@@ -183,7 +183,7 @@ impl Compiler {
                 else {
                     continue;
                 };
-                for view in 0..views {
+                for (view, answers) in refined[t].iter_mut().enumerate() {
                     let row = b * views + view;
                     for (c, request) in map.iter().enumerate() {
                         let Some(k) = request else { continue };
@@ -195,7 +195,7 @@ impl Compiler {
                             sigma[[row, position, c, 0]] as f64,
                             sigma[[row, position, c, 1]] as f64,
                         ];
-                        refined[t][view][*k] =
+                        answers[*k] =
                             pixel_answer(&clouds[b], view, normalized_mu, normalized_sigma);
                     }
                 }

@@ -252,7 +252,7 @@ fn noise_scales(clip: &Clip, min_views: usize) -> Vec<f64> {
 fn scaled_clip(clip: &Clip, settings: &SolveSettings) -> (Option<Clip>, Option<Vec<f64>>) {
     let joints = clip.joints.len();
     let scales = match settings.sigma_scale {
-        SigmaScale::Fixed(scale) if scale == 1.0 => return (None, None),
+        SigmaScale::Fixed(1.0) => return (None, None),
         SigmaScale::Fixed(scale) => vec![scale; joints],
         SigmaScale::FromClip => noise_scales(clip, settings.min_views),
     };

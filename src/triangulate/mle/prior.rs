@@ -203,11 +203,11 @@ pub fn clip_prior(estimates: &[Vec<Option<MleEstimate>>]) -> Option<ClipPrior> {
     }
     let scales: Vec<f64> = NOISE_SCALE_LOG2.map(|k| 2f64.powi(k)).collect();
     // Per noise scale: the best shared σ and every joint's deviance there.
-    let fits: Vec<(f64, Vec<Option<(f64, f64)>>)> = scales
+    let fits: Vec<(f64, JointFits)> = scales
         .par_iter()
         .map(|&s| {
             let shared = shared_sigma(&tracks, s);
-            let per_joint: Vec<Option<(f64, f64)>> = tracks
+            let per_joint: JointFits = tracks
                 .iter()
                 .map(|track| track.as_ref().map(|t| (shared, t.deviance(s, shared))))
                 .collect();
@@ -249,6 +249,9 @@ fn shared_sigma(tracks: &[Option<Track>], noise_scale: f64) -> f64 {
     };
     golden_minimum(lo, hi, SIGMA_SEARCH_STEPS, total).0.exp()
 }
+
+/// Per joint: `(σ, deviance)`, or `None` for a joint with too few frames.
+type JointFits = Vec<Option<(f64, f64)>>;
 
 /// A symmetric matrix stored by its lower band: `rows[i][k]` is `A(i, i − k)`.
 struct SymmetricBand {
@@ -313,7 +316,8 @@ impl SymmetricBand {
         Some(log_det)
     }
 
-    /// Solves `L Lᵀ x = b` after [`Self::factor`].
+    /// Solves `L Lᵀ x = b` after [`Self::factor`] (triangular solves, by index).
+    #[allow(clippy::needless_range_loop)]
     fn solve(&self, mut b: Vec<f64>) -> Vec<f64> {
         let n = self.rows.len();
         for i in 0..n {
