@@ -232,10 +232,7 @@ fn sigma_scale_for(options: &TriangulateOptions) -> Result<SigmaScale, PipelineE
 /// Per joint, the factor on the clip's sigmas its residuals support, from a
 /// Gaussian solve (`triangulate::noise`).
 fn noise_scales(clip: &Clip, min_views: usize) -> Vec<f64> {
-    let params = MleParams {
-        solver: clip.solver,
-        ..MleParams::for_units(&clip.units)
-    };
+    let params = mle_params(clip);
     let gaussian = mle_clip(
         &clip.cameras,
         &clip.frames,
@@ -337,6 +334,14 @@ fn acceleration_prior(
     }
 }
 
+/// The MLE's settings for the clip: its 3D solver and its units' tolerance.
+fn mle_params(clip: &Clip) -> MleParams {
+    MleParams {
+        solver: clip.solver,
+        ..MleParams::for_units(&clip.units)
+    }
+}
+
 /// The MLE over the clip (with the compiler branch when given), then the
 /// trajectory refinement when asked for.
 fn mle_estimates(
@@ -346,10 +351,7 @@ fn mle_estimates(
     settings: &SolveSettings,
 ) -> (Vec<Vec<Option<MleEstimate>>>, Option<TemporalPriorOutput>) {
     let min_views = settings.min_views;
-    let params = MleParams {
-        solver: clip.solver,
-        ..MleParams::for_units(&clip.units)
-    };
+    let params = mle_params(clip);
     let mut estimates = mle_clip(
         &clip.cameras,
         &clip.frames,

@@ -349,21 +349,8 @@ mod tests {
             Vector3::new(0.2, 0.1, 0.0),
             Vector3::new(-0.1, 0.3, 0.2),
         ];
-        let frame: Vec<Vec<Option<[f64; 2]>>> = cameras
-            .iter()
-            .map(|c| {
-                joints
-                    .iter()
-                    .map(|p| Some(c.project(p).unwrap().into()))
-                    .collect()
-            })
-            .collect();
-        let sigma: Vec<Vec<Option<[f64; 2]>>> = cameras
-            .iter()
-            .map(|_| vec![Some([2.0, 3.0]); joints.len()])
-            .collect();
-        let clouds =
-            build_point_clouds(&cameras, &[frame.clone(), frame], &[sigma.clone(), sigma]).unwrap();
+        let (keypoints, sigma) = exact_window(&cameras, &joints, [2.0, 3.0], 2);
+        let clouds = build_point_clouds(&cameras, &keypoints, &sigma).unwrap();
         assert_eq!(clouds.points.shape(), &[4, 2, 3, 4, FEATURE_COUNT]);
         assert!(clouds.mask.iter().all(|&m| m == 1.0));
         for i in 0..4 {
@@ -386,11 +373,14 @@ mod tests {
         }
     }
 
-    /// One frame of every camera's exact projection of `joints`, sigma 2 px.
+    /// `frames` identical frames of every camera's exact projection of `joints`,
+    /// every keypoint with this sigma.
     #[allow(clippy::type_complexity)]
     fn exact_window(
         cameras: &[Camera],
         joints: &[Vector3<f64>],
+        sigma: [f64; 2],
+        frames: usize,
     ) -> (
         Vec<Vec<Vec<Option<[f64; 2]>>>>,
         Vec<Vec<Vec<Option<[f64; 2]>>>>,
@@ -404,15 +394,15 @@ mod tests {
                     .collect()
             })
             .collect();
-        let sigma = vec![vec![Some([2.0, 2.0]); joints.len()]; cameras.len()];
-        (vec![frame], vec![sigma])
+        let sigma = vec![vec![Some(sigma); joints.len()]; cameras.len()];
+        (vec![frame; frames], vec![sigma; frames])
     }
 
     #[test]
     fn a_capped_cloud_keeps_the_steepest_views_and_their_exact_points() {
         let cameras = test_rig(9);
         let joints = [Vector3::new(0.1, 0.0, 0.3), Vector3::new(-0.2, 0.1, 0.1)];
-        let (keypoints, sigma) = exact_window(&cameras, &joints);
+        let (keypoints, sigma) = exact_window(&cameras, &joints, [2.0, 2.0], 1);
         let all = build_point_clouds(&cameras, &keypoints, &sigma).unwrap();
         let capped = build_point_clouds_from(&cameras, &keypoints, &sigma, 3).unwrap();
         assert_eq!(capped.points.shape(), &[9, 1, 2, 4, FEATURE_COUNT]);

@@ -202,44 +202,43 @@ pub fn clip_prior(estimates: &[Vec<Option<MleEstimate>>]) -> Option<ClipPrior> {
         return None;
     }
     let scales: Vec<f64> = NOISE_SCALE_LOG2.map(|k| 2f64.powi(k)).collect();
-    // Per noise scale: the best shared σ and every joint's deviance there.
-    let fits: Vec<(f64, JointFits)> = scales
+    let bracket = sigma_bracket(&tracks);
+    // Per noise scale: the best shared σ and the total deviance there.
+    let fits: Vec<(f64, f64)> = scales
         .par_iter()
-        .map(|&s| {
-            let shared = shared_sigma(&tracks, s);
-            let per_joint: JointFits = tracks
-                .iter()
-                .map(|track| track.as_ref().map(|t| (shared, t.deviance(s, shared))))
-                .collect();
-            let total = per_joint.iter().flatten().map(|(_, d)| d).sum::<f64>();
-            (total, per_joint)
-        })
+        .map(|&s| shared_sigma(&tracks, s, bracket))
         .collect();
-    let (best, (_, per_joint)) = fits
+    let (best, &(sigma, _)) = fits
         .iter()
         .enumerate()
-        .filter(|(_, (total, _))| total.is_finite())
-        .min_by(|a, b| a.1 .0.total_cmp(&b.1 .0))?;
+        .filter(|(_, (_, total))| total.is_finite())
+        .min_by(|a, b| a.1 .1.total_cmp(&b.1 .1))?;
     let noise_scale = scales[best];
     Some(ClipPrior {
         noise_scale,
-        acceleration_sd: per_joint
+        acceleration_sd: tracks
             .iter()
-            .map(|fit| fit.map(|(sigma, _)| sigma / noise_scale.sqrt()))
+            .map(|track| track.as_ref().map(|_| sigma / noise_scale.sqrt()))
             .collect(),
     })
 }
 
-/// One σ for every joint: the least total deviance at noise scale `s`.
-fn shared_sigma(tracks: &[Option<Track>], noise_scale: f64) -> f64 {
+/// The range of `ln σ` searched: around the median over joints of their
+/// second-difference RMS.
+fn sigma_bracket(tracks: &[Option<Track>]) -> (f64, f64) {
     let mut roughness: Vec<f64> = tracks.iter().flatten().map(|t| t.roughness).collect();
     roughness.sort_by(f64::total_cmp);
     let centre = roughness[roughness.len() / 2].ln();
     let ln2 = std::f64::consts::LN_2;
-    let (lo, hi) = (
+    (
         centre - SIGMA_SEARCH_BELOW_LOG2 * ln2,
         centre + SIGMA_SEARCH_ABOVE_LOG2 * ln2,
-    );
+    )
+}
+
+/// One σ for every joint at noise scale `s`: the least total deviance, and that
+/// total.
+fn shared_sigma(tracks: &[Option<Track>], noise_scale: f64, (lo, hi): (f64, f64)) -> (f64, f64) {
     let total = |u: f64| -> f64 {
         tracks
             .iter()
@@ -247,11 +246,9 @@ fn shared_sigma(tracks: &[Option<Track>], noise_scale: f64) -> f64 {
             .map(|t| t.deviance(noise_scale, u.exp()))
             .sum()
     };
-    golden_minimum(lo, hi, SIGMA_SEARCH_STEPS, total).0.exp()
+    let (u, deviance) = golden_minimum(lo, hi, SIGMA_SEARCH_STEPS, total);
+    (u.exp(), deviance)
 }
-
-/// Per joint: `(σ, deviance)`, or `None` for a joint with too few frames.
-type JointFits = Vec<Option<(f64, f64)>>;
 
 /// A symmetric matrix stored by its lower band: `rows[i][k]` is `A(i, i − k)`.
 struct SymmetricBand {
