@@ -5,7 +5,9 @@
 
 mod common;
 
-use std::time::Duration;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use common::{Server, ServerOptions};
 use serde_json::{json, Value};
@@ -119,6 +121,7 @@ fn rig(cameras: usize, version: f64) -> Value {
 #[tokio::test]
 async fn kill_9_during_rig_writes_leaves_the_old_or_the_new_rig() {
     const ROUNDS: u64 = 8;
+    const WRITES_TIMEOUT: Duration = Duration::from_secs(60);
     let data = tempfile::tempdir().expect("data dir");
     let (old, new) = (rig(64, 1.0), rig(64, 2.0));
     for round in 0..ROUNDS {
@@ -130,29 +133,39 @@ async fn kill_9_during_rig_writes_leaves_the_old_or_the_new_rig() {
         let url = server.url("/v1/rigs/studio");
         let response = client.put(&url).json(&old).send().await.expect("PUT old");
         assert!(response.status().is_success());
-        // Keep overwriting old ↔ new while the process is killed at a varying moment.
+        // Keep overwriting old ↔ new while the process is killed at a varying moment:
+        // after `round + 1` completed overwrites (so the kill always lands among
+        // writes, however slow the disk), plus a delay that moves it through a write.
+        let completed = Arc::new(AtomicU64::new(0));
         let writer = {
             let (client, url, old, new) = (client.clone(), url.clone(), old.clone(), new.clone());
+            let completed = Arc::clone(&completed);
             tokio::spawn(async move {
-                let mut written = 0u64;
-                for i in 0.. {
+                for i in 0u64.. {
                     let body = if i % 2 == 0 { &new } else { &old };
                     match client.put(&url).json(body).send().await {
-                        Ok(r) if r.status().is_success() => written += 1,
+                        Ok(r) if r.status().is_success() => {
+                            completed.fetch_add(1, Ordering::SeqCst);
+                        }
                         _ => break,
                     }
                 }
-                written
             })
         };
-        tokio::time::sleep(Duration::from_millis(20 + 37 * round)).await;
+        let started = Instant::now();
+        while completed.load(Ordering::SeqCst) <= round {
+            assert!(
+                started.elapsed() < WRITES_TIMEOUT,
+                "round {round}: fewer than {} overwrites in {WRITES_TIMEOUT:?}",
+                round + 1
+            );
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+        tokio::time::sleep(Duration::from_millis(3 * round)).await;
         server.signal("KILL");
-        let written = writer.await.expect("writer");
+        writer.await.expect("writer");
+        let written = completed.load(Ordering::SeqCst);
         println!("round {round}: killed after {written} completed overwrites");
-        assert!(
-            written > 0,
-            "round {round}: the kill came while rigs were being written"
-        );
         drop(server);
         let store =
             upose3d::rigs::RigStore::open(data.path()).expect("the store opens after kill -9");
