@@ -384,7 +384,7 @@ async fn post_slow(url: String, body: Value, pause: Duration) -> u16 {
 
 #[tokio::test]
 async fn requests_over_the_concurrency_limit_get_429_while_the_rest_succeed() {
-    let limit = 2;
+    let limit: i64 = 2;
     let server =
         Server::start_with(ServerOptions::default().arg("--max-concurrent", &limit.to_string()));
     let url = server.url("/v1/triangulate");
@@ -397,7 +397,7 @@ async fn requests_over_the_concurrency_limit_get_429_while_the_rest_succeed() {
             ))
         })
         .collect();
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    server.wait_in_flight(limit).await;
     let mut excess = Vec::new();
     for _ in 0..3 {
         let (status, body) = post(&server, &request("dlt")).await;
@@ -421,7 +421,7 @@ async fn sigterm_lets_the_request_in_flight_finish_then_exits_0() {
         request("dlt"),
         Duration::from_millis(1500),
     ));
-    tokio::time::sleep(Duration::from_millis(400)).await;
+    server.wait_in_flight(1).await;
     server.signal("TERM");
     assert_eq!(
         in_flight.await.unwrap(),

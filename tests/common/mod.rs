@@ -151,6 +151,31 @@ impl Server {
         )
     }
 
+    /// Polls `/metrics` until at least `requests` other requests are being served
+    /// (the gauge counts the `/metrics` request itself too).
+    pub async fn wait_in_flight(&self, requests: i64) {
+        let started = Instant::now();
+        loop {
+            let text = match reqwest::get(self.url("/metrics")).await {
+                Ok(response) => response.text().await.unwrap_or_default(),
+                Err(_) => String::new(),
+            };
+            let gauge = text
+                .lines()
+                .find_map(|l| l.strip_prefix("upose3d_requests_in_flight "))
+                .and_then(|v| v.trim().parse::<i64>().ok())
+                .unwrap_or(0);
+            if gauge - 1 >= requests {
+                return;
+            }
+            assert!(
+                started.elapsed() < START_TIMEOUT,
+                "fewer than {requests} requests in flight after {START_TIMEOUT:?}"
+            );
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    }
+
     /// Polls `/health/ready` until it answers 200.
     pub async fn wait_ready(&self) -> Duration {
         let started = Instant::now();
