@@ -1,0 +1,398 @@
+//! Per-camera health: each camera's keypoints against the 3D points triangulated
+//! from the other cameras (leave-one-out), summarized as robust residual statistics
+//! and as the camera-pose error that best explains them, with a verdict whose
+//! thresholds are multiples of the keypoints' own sigma.
+//!
+//! A camera that is off biases the points the others are tested against, so the
+//! worst camera judged `off` is left out of the triangulations and the rest are
+//! judged again (while at least three cameras remain to test each other).
+
+use nalgebra::{Matrix2, Matrix2x6, Matrix4, Matrix6, Vector2, Vector3, Vector4, Vector6};
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use super::{
+    projection, robust_scale, robust_weight, solve_point, tracks_of, Track, MIN_OBSERVATIONS,
+};
+use crate::camera::Camera;
+use crate::triangulate::mle::ViewKeypoints;
+
+/// `off` when the camera-pose error moves its keypoints by at least this many
+/// sigma (RMS over its observations).
+pub const OFF_RATIO: f64 = 1.0;
+/// `suspect` from this many sigma.
+pub const SUSPECT_RATIO: f64 = 0.5;
+/// χ² (6 degrees of freedom) a pose error must exceed to count at all: p = 10⁻⁶.
+pub const CHI2_SIGNIFICANT: f64 = 35.89;
+/// IRLS passes of the pose-error fit.
+const FIT_ITERATIONS: usize = 10;
+/// Ridge on the pose-error normal equations, relative to their diagonal.
+const RIDGE: f64 = 1e-9;
+/// Lowest robust noise scale used to normalize χ² (sigma stated 2× too large).
+const MIN_NOISE_SCALE: f64 = 0.5;
+
+/// The verdict on one camera's calibration.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Verdict {
+    /// Its keypoints agree with the other cameras within their sigma.
+    Ok,
+    /// A systematic error of at least half a sigma.
+    Suspect,
+    /// A systematic error of at least one sigma: recalibrate or refine.
+    Off,
+    /// Too few keypoints seen by two other cameras to judge.
+    Unknown,
+}
+
+/// A 2D pattern of the residuals about the principal point.
+#[derive(Clone, Copy, Debug, Default, Serialize, ToSchema)]
+pub struct Pattern {
+    /// Rotation of the image about the principal point, degrees.
+    pub rotation_deg: f64,
+    /// Scale about the principal point, percent.
+    pub scale_percent: f64,
+}
+
+/// The camera-pose change that best explains the residuals.
+#[derive(Clone, Copy, Debug, Default, Serialize, ToSchema)]
+pub struct PoseError {
+    /// Angle of the rotation, degrees.
+    pub rotation_deg: f64,
+    /// Distance the camera centre moves, rig units.
+    pub translation: f64,
+}
+
+/// Residual statistics and verdict of one camera.
+#[derive(Clone, Debug, Serialize, ToSchema)]
+pub struct CameraHealth {
+    pub camera: String,
+    /// Keypoints of this camera also seen by two other cameras.
+    pub observations: usize,
+    pub verdict: Verdict,
+    /// Robust (Student-t weighted) mean residual, observed − predicted, px.
+    pub mean_offset_px: [f64; 2],
+    /// Robust spread of the residuals about that mean, px.
+    pub spread_px: f64,
+    pub pattern: Pattern,
+    pub pose_error: PoseError,
+    /// RMS displacement of the keypoints by that pose error, px.
+    pub systematic_px: f64,
+    /// The keypoints' sigma, px: the median expected residual sd (the keypoint's
+    /// sigma and the uncertainty of the point from the other cameras), times the
+    /// noise scale when the residuals are wider than stated.
+    pub sigma_px: f64,
+    /// `systematic_px / sigma_px`, the verdict's measure.
+    pub ratio: f64,
+    /// χ² of the pose error (6 degrees of freedom) on the robust noise scale.
+    pub chi2: f64,
+    /// Robust scale of the sigma-normalized residuals (1 when sigma is honest).
+    pub noise_scale: f64,
+}
+
+impl CameraHealth {
+    pub fn is_flagged(&self) -> bool {
+        matches!(self.verdict, Verdict::Off | Verdict::Suspect)
+    }
+}
+
+/// The health of every camera of a take (`[frame][camera]` keypoints with sigma).
+pub fn camera_health(cameras: &[Camera], frames: &[Vec<ViewKeypoints>]) -> Vec<CameraHealth> {
+    health_of_tracks(cameras, &tracks_of(frames))
+}
+
+pub(crate) fn health_of_tracks(cameras: &[Camera], tracks: &[Track]) -> Vec<CameraHealth> {
+    let mut excluded = vec![false; cameras.len()];
+    let mut health: Vec<Option<CameraHealth>> = vec![None; cameras.len()];
+    loop {
+        for camera in 0..cameras.len() {
+            if !excluded[camera] {
+                health[camera] = Some(one_camera(cameras, tracks, camera, &excluded));
+            }
+        }
+        let active = excluded.iter().filter(|e| !**e).count();
+        let worst = (0..cameras.len())
+            .filter(|&c| !excluded[c])
+            .filter_map(|c| health[c].as_ref().map(|h| (c, h)))
+            .filter(|(_, h)| h.verdict == Verdict::Off)
+            .max_by(|a, b| a.1.ratio.total_cmp(&b.1.ratio))
+            .map(|(c, _)| c);
+        match worst {
+            Some(camera) if active >= 4 => excluded[camera] = true,
+            _ => break,
+        }
+    }
+    health
+        .into_iter()
+        .zip(cameras)
+        .map(|(h, camera)| h.unwrap_or_else(|| unknown(camera.name(), 0)))
+        .collect()
+}
+
+/// One residual of the tested camera.
+struct Residual {
+    /// Observed − predicted, px.
+    residual: Vector2<f64>,
+    /// Whitened by the residual's expected covariance.
+    whitened: Vector2<f64>,
+    /// `d predicted / d (rotation, translation)` of the camera, px.
+    pose_jacobian: Matrix2x6<f64>,
+    /// The same, whitened.
+    whitened_jacobian: Matrix2x6<f64>,
+    /// The observed keypoint relative to the principal point, px.
+    from_centre: Vector2<f64>,
+    /// Expected residual sd, px.
+    sd_px: f64,
+}
+
+fn one_camera(
+    cameras: &[Camera],
+    tracks: &[Track],
+    tested: usize,
+    excluded: &[bool],
+) -> CameraHealth {
+    let camera = &cameras[tested];
+    let residuals: Vec<Residual> = tracks
+        .iter()
+        .filter_map(|track| residual_of(cameras, track, tested, excluded))
+        .collect();
+    if residuals.len() < MIN_OBSERVATIONS {
+        return unknown(camera.name(), residuals.len());
+    }
+    let (delta, weights, information) = fit_pose_error(&residuals);
+    let mut squared: Vec<f64> = residuals
+        .iter()
+        .map(|r| (r.whitened - r.whitened_jacobian * delta).norm_squared())
+        .collect();
+    let noise_scale = robust_scale(&mut squared);
+    let systematic_px = (residuals
+        .iter()
+        .map(|r| (r.pose_jacobian * delta).norm_squared())
+        .sum::<f64>()
+        / residuals.len() as f64)
+        .sqrt();
+    let mut sds: Vec<f64> = residuals.iter().map(|r| r.sd_px).collect();
+    sds.sort_by(f64::total_cmp);
+    let sigma_px = sds[sds.len() / 2] * noise_scale.max(1.0);
+    let ratio = systematic_px / sigma_px;
+    let chi2 = delta.dot(&(information * delta)) / noise_scale.max(MIN_NOISE_SCALE).powi(2);
+    let significant = chi2 >= CHI2_SIGNIFICANT;
+    let verdict = if significant && ratio >= OFF_RATIO {
+        Verdict::Off
+    } else if significant && ratio >= SUSPECT_RATIO {
+        Verdict::Suspect
+    } else {
+        Verdict::Ok
+    };
+    let (mean_offset, spread_px, pattern) = residual_pattern(&residuals, &weights);
+    CameraHealth {
+        camera: camera.name().to_string(),
+        observations: residuals.len(),
+        verdict,
+        mean_offset_px: mean_offset.into(),
+        spread_px,
+        pattern,
+        pose_error: PoseError {
+            rotation_deg: Vector3::new(delta[0], delta[1], delta[2])
+                .norm()
+                .to_degrees(),
+            translation: Vector3::new(delta[3], delta[4], delta[5]).norm(),
+        },
+        systematic_px,
+        sigma_px,
+        ratio,
+        chi2,
+        noise_scale,
+    }
+}
+
+fn unknown(camera: &str, observations: usize) -> CameraHealth {
+    CameraHealth {
+        camera: camera.to_string(),
+        observations,
+        verdict: Verdict::Unknown,
+        mean_offset_px: [0.0; 2],
+        spread_px: 0.0,
+        pattern: Pattern::default(),
+        pose_error: PoseError::default(),
+        systematic_px: 0.0,
+        sigma_px: 0.0,
+        ratio: 0.0,
+        chi2: 0.0,
+        noise_scale: 1.0,
+    }
+}
+
+/// The tested camera's residual of one track against the point from the others.
+fn residual_of(
+    cameras: &[Camera],
+    track: &Track,
+    tested: usize,
+    excluded: &[bool],
+) -> Option<Residual> {
+    let sighting = track.sightings.iter().find(|s| s.camera == tested)?;
+    let (point, information) =
+        solve_point(cameras, track, |c| c != tested && !excluded[c], None, None)?;
+    let point_covariance = information.try_inverse()?;
+    let camera = &cameras[tested];
+    let (predicted, d_world, d_camera) = projection(camera, &point)?;
+    let covariance = Matrix2::from_diagonal(&sighting.sigma.component_mul(&sighting.sigma))
+        + d_world * point_covariance * d_world.transpose();
+    let whitening = covariance.cholesky()?.l().try_inverse()?;
+    let point_in_camera = camera.point_in_camera(&point);
+    let pose_jacobian = pose_jacobian(&d_camera, &point_in_camera);
+    let residual = sighting.pixel - predicted;
+    let intrinsics = camera.intrinsics();
+    Some(Residual {
+        residual,
+        whitened: whitening * residual,
+        pose_jacobian,
+        whitened_jacobian: whitening * pose_jacobian,
+        from_centre: sighting.pixel - Vector2::new(intrinsics.cx, intrinsics.cy),
+        sd_px: (0.5 * covariance.trace()).sqrt(),
+    })
+}
+
+/// `d pixel / d (ω, τ)` of the perturbation `point_in_camera ↦ exp([ω]×) point_in_camera + τ`
+/// at zero: `d pixel / d point_in_camera · [−[x]× | I]`.
+pub(crate) fn pose_jacobian(
+    d_camera: &nalgebra::Matrix2x3<f64>,
+    point_in_camera: &Vector3<f64>,
+) -> Matrix2x6<f64> {
+    let mut jacobian = Matrix2x6::zeros();
+    jacobian
+        .fixed_view_mut::<2, 3>(0, 0)
+        .copy_from(&(-(d_camera * point_in_camera.cross_matrix())));
+    jacobian.fixed_view_mut::<2, 3>(0, 3).copy_from(d_camera);
+    jacobian
+}
+
+/// Student-t IRLS fit of the whitened residuals by a pose error: the error, the
+/// final weights and the information matrix `Σ w Aᵀ A`.
+fn fit_pose_error(residuals: &[Residual]) -> (Vector6<f64>, Vec<f64>, Matrix6<f64>) {
+    let mut delta = Vector6::zeros();
+    let mut weights = vec![1.0; residuals.len()];
+    let mut information = Matrix6::zeros();
+    for _ in 0..FIT_ITERATIONS {
+        information = Matrix6::zeros();
+        let mut gradient = Vector6::zeros();
+        for (r, w) in residuals.iter().zip(weights.iter_mut()) {
+            *w = robust_weight((r.whitened - r.whitened_jacobian * delta).norm_squared());
+            information += *w * r.whitened_jacobian.transpose() * r.whitened_jacobian;
+            gradient += *w * r.whitened_jacobian.transpose() * r.whitened;
+        }
+        let ridged = information + Matrix6::from_diagonal(&(information.diagonal() * RIDGE));
+        match ridged.cholesky() {
+            Some(factor) => delta = factor.solve(&gradient),
+            None => break,
+        }
+    }
+    (delta, weights, information)
+}
+
+/// Weighted mean residual, robust spread about it, and the rotation / scale about
+/// the principal point that best explain what remains.
+fn residual_pattern(residuals: &[Residual], weights: &[f64]) -> (Vector2<f64>, f64, Pattern) {
+    let total: f64 = weights.iter().sum::<f64>().max(f64::MIN_POSITIVE);
+    let mean = residuals
+        .iter()
+        .zip(weights)
+        .fold(Vector2::zeros(), |s, (r, w)| s + *w * r.residual)
+        / total;
+    let mut squared: Vec<f64> = residuals
+        .iter()
+        .map(|r| (r.residual - mean).norm_squared())
+        .collect();
+    let spread = robust_scale(&mut squared);
+    // r ≈ o + θ·perp(u) + κ·u with u the keypoint from the principal point.
+    let mut normal = Matrix4::zeros();
+    let mut rhs = Vector4::zeros();
+    for (r, w) in residuals.iter().zip(weights) {
+        let u = r.from_centre;
+        for (row, value) in [
+            (Vector4::new(1.0, 0.0, -u.y, u.x), r.residual.x),
+            (Vector4::new(0.0, 1.0, u.x, u.y), r.residual.y),
+        ] {
+            normal += *w * row * row.transpose();
+            rhs += *w * row * value;
+        }
+    }
+    let pattern = normal
+        .cholesky()
+        .map(|f| f.solve(&rhs))
+        .map(|p| Pattern {
+            rotation_deg: p[2].to_degrees(),
+            scale_percent: 100.0 * p[3],
+        })
+        .unwrap_or_default();
+    (mean, spread, pattern)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::testing::*;
+    use super::*;
+
+    fn verdicts(health: &[CameraHealth]) -> Vec<Verdict> {
+        health.iter().map(|h| h.verdict).collect()
+    }
+
+    #[test]
+    fn an_untouched_rig_is_ok_everywhere() {
+        let cameras = ring(4);
+        let frames = observe(&cameras, &motion(60, 17), 3.0, 0.02, &mut Rng(7));
+        let health = camera_health(&cameras, &frames);
+        assert_eq!(verdicts(&health), vec![Verdict::Ok; 4], "{health:#?}");
+        for h in &health {
+            assert!(h.ratio < 0.2, "{h:?}");
+            assert!((h.noise_scale - 1.0).abs() < 0.2, "{h:?}");
+        }
+    }
+
+    #[test]
+    fn a_bumped_camera_is_off_and_only_it() {
+        let truth = ring(4);
+        let frames = observe(&truth, &motion(60, 17), 3.0, 0.02, &mut Rng(11));
+        let mut believed = truth.clone();
+        believed[2] = bumped(
+            &truth[2],
+            Vector3::new(0.3, 1.0, 0.2),
+            1.0,
+            Vector3::new(30.0, 0.0, 0.0),
+        );
+        let health = camera_health(&believed, &frames);
+        assert_eq!(
+            verdicts(&health),
+            vec![Verdict::Ok, Verdict::Ok, Verdict::Off, Verdict::Ok],
+            "{health:#?}"
+        );
+        let off = &health[2];
+        assert!((off.pose_error.rotation_deg - 1.0).abs() < 0.3, "{off:?}");
+    }
+
+    #[test]
+    fn a_rotation_about_the_axis_shows_in_the_pattern() {
+        let truth = ring(5);
+        let frames = observe(&truth, &motion(40, 17), 1.0, 0.0, &mut Rng(3));
+        let mut believed = truth.clone();
+        // The believed camera is rolled by +2°: its predictions turn, so the
+        // observed keypoints look turned by −2° about the principal point.
+        believed[0] = bumped(&truth[0], Vector3::z(), 2.0, Vector3::zeros());
+        let health = camera_health(&believed, &frames);
+        assert_eq!(health[0].verdict, Verdict::Off);
+        assert!(
+            (health[0].pattern.rotation_deg.abs() - 2.0).abs() < 0.2,
+            "{:?}",
+            health[0]
+        );
+    }
+
+    #[test]
+    fn too_few_keypoints_is_unknown() {
+        let cameras = ring(3);
+        let frames = observe(&cameras, &motion(2, 17), 2.0, 0.0, &mut Rng(5));
+        let health = camera_health(&cameras, &frames);
+        assert_eq!(verdicts(&health), vec![Verdict::Unknown; 3]);
+        assert_eq!(health[0].observations, 34);
+    }
+}

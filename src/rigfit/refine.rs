@@ -1,0 +1,826 @@
+//! Bundle adjustment of a rig from a take: the extrinsics (optionally the focal
+//! lengths) of the cameras allowed to move, jointly with every 3D keypoint.
+//!
+//! The keypoints are eliminated by variable projection: for given cameras each
+//! point is its own weighted least-squares optimum (a 3-unknown Gauss-Newton), and
+//! Levenberg-Marquardt (the `levenberg-marquardt` crate) runs over the camera
+//! parameters alone with the projected Jacobian `J_θ − J_X (J_Xᵀ J_X)⁻¹ J_Xᵀ J_θ`, so
+//! hundreds of frames cost a dense problem of 6–7 columns per moving camera. The
+//! Student-t image density enters as IRLS weights, renewed between LM runs.
+//!
+//! Gauge: cameras that do not move fix the origin, axes and scale of the original
+//! rig; when fewer than two stay fixed, the refined rig is mapped back by the
+//! similarity that best aligns its camera centres with the original ones. A
+//! refinement that does not lower the robust cost changes nothing.
+
+use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
+use nalgebra::storage::Owned;
+use nalgebra::{DMatrix, DVector, Dyn, Matrix2, Matrix3, Rotation3, Vector2, Vector3};
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use super::health::{health_of_tracks, pose_jacobian, CameraHealth};
+use super::{
+    frames_with_tracks, projection, robust_cost, robust_weight, solve_point, spans_a_line,
+    tracks_of, RigFitError, Track, MIN_FRAMES, MIN_OBSERVATIONS,
+};
+use crate::camera::Camera;
+use crate::triangulate::mle::ViewKeypoints;
+
+/// IRLS passes (each one Levenberg-Marquardt run on fixed weights).
+const IRLS_PASSES: usize = 8;
+/// Relative robust-cost change that ends the passes.
+const COST_TOLERANCE: f64 = 1e-7;
+/// Pose parameters per moving camera: rotation (3) and translation (3).
+const POSE_PARAMETERS: usize = 6;
+/// Largest standard deviation of a moving camera's rotation (degrees) that the
+/// keypoints must allow, else the motion is degenerate for it.
+const MAX_ROTATION_SD_DEG: f64 = 0.2;
+/// Largest standard deviation of its position, as a fraction of its distance to
+/// the keypoints.
+const MAX_POSITION_SD_FRACTION: f64 = 0.01;
+
+/// Which cameras the refinement may move.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub enum FreeCameras {
+    /// Those whose health is `off` or `suspect`.
+    #[default]
+    Flagged,
+    /// Every camera (the gauge then comes from aligning the camera centres).
+    All,
+    /// These, by name.
+    Named(Vec<String>),
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct RefineOptions {
+    pub free: FreeCameras,
+    /// Also refine one focal-length scale per moving camera.
+    pub focal: bool,
+}
+
+/// What the refinement did to one camera.
+#[derive(Clone, Debug, Serialize, ToSchema)]
+pub struct CameraChange {
+    pub camera: String,
+    /// Whether the refinement was allowed to move it.
+    pub refined: bool,
+    /// Angle of the rotation from the original, degrees.
+    pub rotation_deg: f64,
+    /// Distance its centre moved, rig units.
+    pub position: f64,
+    /// Change of its focal length, percent.
+    pub focal_percent: f64,
+}
+
+/// The result of a refinement.
+#[derive(Clone, Debug)]
+pub struct Refinement {
+    /// The refined cameras (the original ones when `applied` is false).
+    pub cameras: Vec<Camera>,
+    /// Whether anything changed.
+    pub applied: bool,
+    /// Why nothing changed, when so.
+    pub reason: Option<String>,
+    pub changes: Vec<CameraChange>,
+    pub health_before: Vec<CameraHealth>,
+    pub health_after: Vec<CameraHealth>,
+    /// The robust (Student-t) cost of every keypoint, before and after.
+    pub robust_cost_before: f64,
+    pub robust_cost_after: f64,
+    /// Mean reprojection error of every keypoint, px, before and after.
+    pub reprojection_px_before: f64,
+    pub reprojection_px_after: f64,
+    pub frames: usize,
+    pub observations: usize,
+}
+
+/// Refines `cameras` from a take (`[frame][camera]` keypoints with sigma).
+pub fn refine_rig(
+    cameras: &[Camera],
+    frames: &[Vec<ViewKeypoints>],
+    options: &RefineOptions,
+) -> Result<Refinement, RigFitError> {
+    let tracks = tracks_of(frames);
+    let frame_count = frames_with_tracks(&tracks);
+    if frame_count < MIN_FRAMES {
+        return Err(RigFitError::TooFewFrames {
+            frames: frame_count,
+            required: MIN_FRAMES,
+        });
+    }
+    let health_before = health_of_tracks(cameras, &tracks);
+    let free = free_cameras(cameras, &health_before, &options.free)?;
+    for &camera in &free {
+        let observations = health_before[camera].observations;
+        if observations < MIN_OBSERVATIONS {
+            return Err(RigFitError::TooFewObservations {
+                camera: cameras[camera].name().to_string(),
+                observations,
+                required: MIN_OBSERVATIONS,
+            });
+        }
+    }
+    if options.free == FreeCameras::All && cameras.len() < 3 {
+        return Err(RigFitError::Invalid {
+            field: "cameras".into(),
+            message: "refining every camera needs at least 3 (the gauge comes from their centres)"
+                .into(),
+        });
+    }
+    let points = robust_points(cameras, &tracks, None);
+    let solved: Vec<Vector3<f64>> = points.iter().flatten().copied().collect();
+    if spans_a_line(&solved) {
+        return Err(RigFitError::Degenerate {
+            reason: "the keypoints lie along a line; refinement needs a person moving through the volume"
+                .into(),
+        });
+    }
+    let (cost_before, reprojection_before) = cost_of(cameras, &tracks, &points);
+    let observations = tracks.iter().map(|t| t.sightings.len()).sum();
+    let unchanged = |reason: String, health_after: Vec<CameraHealth>| Refinement {
+        cameras: cameras.to_vec(),
+        applied: false,
+        reason: Some(reason),
+        changes: changes_of(cameras, cameras, &free),
+        health_before: health_before.clone(),
+        health_after,
+        robust_cost_before: cost_before,
+        robust_cost_after: cost_before,
+        reprojection_px_before: reprojection_before,
+        reprojection_px_after: reprojection_before,
+        frames: frame_count,
+        observations,
+    };
+    if free.is_empty() {
+        return Ok(unchanged(
+            "no camera is flagged: nothing to refine".into(),
+            health_before.clone(),
+        ));
+    }
+    let (mut refined, mut points) = adjust(cameras, &tracks, points, &free, options.focal)?;
+    if free.len() + 2 > cameras.len() {
+        let similarity = Similarity::aligning(&refined, cameras);
+        refined = refined
+            .iter()
+            .map(|c| similarity.apply_to_camera(c))
+            .collect::<Result<_, _>>()?;
+        points = points
+            .iter()
+            .map(|p| p.map(|p| similarity.apply(&p)))
+            .collect();
+    }
+    let points = robust_points(&refined, &tracks, Some(&points));
+    let (cost_after, reprojection_after) = cost_of(&refined, &tracks, &points);
+    let health_after = health_of_tracks(&refined, &tracks);
+    if !(cost_after < cost_before) {
+        return Ok(unchanged(
+            format!("the refinement does not lower the robust cost ({cost_after:.1} vs {cost_before:.1})"),
+            health_before.clone(),
+        ));
+    }
+    Ok(Refinement {
+        changes: changes_of(cameras, &refined, &free),
+        cameras: refined,
+        applied: true,
+        reason: None,
+        health_before,
+        health_after,
+        robust_cost_before: cost_before,
+        robust_cost_after: cost_after,
+        reprojection_px_before: reprojection_before,
+        reprojection_px_after: reprojection_after,
+        frames: frame_count,
+        observations,
+    })
+}
+
+fn free_cameras(
+    cameras: &[Camera],
+    health: &[CameraHealth],
+    free: &FreeCameras,
+) -> Result<Vec<usize>, RigFitError> {
+    match free {
+        FreeCameras::Flagged => Ok((0..cameras.len())
+            .filter(|&c| health[c].is_flagged())
+            .collect()),
+        FreeCameras::All => Ok((0..cameras.len()).collect()),
+        FreeCameras::Named(names) => names
+            .iter()
+            .enumerate()
+            .map(|(i, name)| {
+                cameras
+                    .iter()
+                    .position(|c| c.name() == name)
+                    .ok_or_else(|| RigFitError::Invalid {
+                        field: format!("cameras[{i}]"),
+                        message: format!("no camera `{name}` in the rig"),
+                    })
+            })
+            .collect(),
+    }
+}
+
+/// Every track's robust point (warm started from `start` where given).
+fn robust_points(
+    cameras: &[Camera],
+    tracks: &[Track],
+    start: Option<&[Option<Vector3<f64>>]>,
+) -> Vec<Option<Vector3<f64>>> {
+    tracks
+        .iter()
+        .enumerate()
+        .map(|(i, track)| {
+            let start = start.and_then(|s| s[i]);
+            solve_point(cameras, track, |_| true, start, None).map(|(p, _)| p)
+        })
+        .collect()
+}
+
+/// The robust cost and the mean reprojection error (px) of every sighting.
+fn cost_of(cameras: &[Camera], tracks: &[Track], points: &[Option<Vector3<f64>>]) -> (f64, f64) {
+    let (mut cost, mut error, mut count) = (0.0, 0.0, 0usize);
+    for (track, point) in tracks.iter().zip(points) {
+        for s in &track.sightings {
+            let predicted = point.and_then(|p| projection(&cameras[s.camera], &p));
+            match predicted {
+                Some((pixel, _, _)) => {
+                    let residual = s.pixel - pixel;
+                    cost += robust_cost(residual.component_div(&s.sigma).norm_squared());
+                    error += residual.norm();
+                    count += 1;
+                }
+                // A sighting without a point costs what an outlier of 100 sigma costs.
+                None => cost += robust_cost(1e4),
+            }
+        }
+    }
+    (cost, error / count.max(1) as f64)
+}
+
+fn changes_of(original: &[Camera], refined: &[Camera], free: &[usize]) -> Vec<CameraChange> {
+    original
+        .iter()
+        .zip(refined)
+        .enumerate()
+        .map(|(i, (before, after))| {
+            let relative = after.rotation_camera_from_world()
+                * before.rotation_camera_from_world().transpose();
+            CameraChange {
+                camera: before.name().to_string(),
+                refined: free.contains(&i),
+                rotation_deg: Rotation3::from_matrix_unchecked(relative)
+                    .angle()
+                    .to_degrees(),
+                position: (after.centre_in_world() - before.centre_in_world()).norm(),
+                focal_percent: 100.0 * (after.intrinsics().fx / before.intrinsics().fx - 1.0),
+            }
+        })
+        .collect()
+}
+
+/// IRLS over Levenberg-Marquardt runs: the refined cameras and points.
+fn adjust(
+    cameras: &[Camera],
+    tracks: &[Track],
+    mut points: Vec<Option<Vector3<f64>>>,
+    free: &[usize],
+    focal: bool,
+) -> Result<(Vec<Camera>, Vec<Option<Vector3<f64>>>), RigFitError> {
+    let mut current = cameras.to_vec();
+    let mut previous_cost = cost_of(&current, tracks, &points).0;
+    let mut checked = false;
+    for _ in 0..IRLS_PASSES {
+        let weights = irls_weights(&current, tracks, &points);
+        let problem = Projected::new(
+            current.clone(),
+            tracks,
+            &weights,
+            points.clone(),
+            free,
+            focal,
+        )?;
+        if !checked {
+            problem.check_constrained()?;
+            checked = true;
+        }
+        let (problem, _report) = LevenbergMarquardt::new().minimize(problem);
+        current = problem.current;
+        points = robust_points(&current, tracks, Some(&problem.points));
+        let cost = cost_of(&current, tracks, &points).0;
+        let settled = (previous_cost - cost).abs() <= COST_TOLERANCE * previous_cost.abs().max(1.0);
+        previous_cost = cost;
+        if settled {
+            break;
+        }
+    }
+    Ok((current, points))
+}
+
+/// The Student-t weight of every sighting at the current cameras and points.
+fn irls_weights(
+    cameras: &[Camera],
+    tracks: &[Track],
+    points: &[Option<Vector3<f64>>],
+) -> Vec<Vec<f64>> {
+    tracks
+        .iter()
+        .zip(points)
+        .map(|(track, point)| {
+            track
+                .sightings
+                .iter()
+                .map(
+                    |s| match point.and_then(|p| projection(&cameras[s.camera], &p)) {
+                        Some((pixel, _, _)) => {
+                            robust_weight((s.pixel - pixel).component_div(&s.sigma).norm_squared())
+                        }
+                        None => 0.0,
+                    },
+                )
+                .collect()
+        })
+        .collect()
+}
+
+/// The weighted least-squares problem over the moving cameras' parameters, with
+/// every point projected out.
+struct Projected<'a> {
+    base: Vec<Camera>,
+    current: Vec<Camera>,
+    /// Camera index → its column block.
+    slot: Vec<Option<usize>>,
+    per_camera: usize,
+    params: DVector<f64>,
+    tracks: &'a [Track],
+    weights: &'a [Vec<f64>],
+    points: Vec<Option<Vector3<f64>>>,
+    rows: usize,
+    valid: bool,
+}
+
+impl<'a> Projected<'a> {
+    fn new(
+        cameras: Vec<Camera>,
+        tracks: &'a [Track],
+        weights: &'a [Vec<f64>],
+        points: Vec<Option<Vector3<f64>>>,
+        free: &[usize],
+        focal: bool,
+    ) -> Result<Self, RigFitError> {
+        let per_camera = POSE_PARAMETERS + usize::from(focal);
+        let mut slot = vec![None; cameras.len()];
+        for (i, &camera) in free.iter().enumerate() {
+            slot[camera] = Some(i);
+        }
+        let rows = 2 * tracks.iter().map(|t| t.sightings.len()).sum::<usize>();
+        Ok(Projected {
+            current: cameras.clone(),
+            base: cameras,
+            slot,
+            per_camera,
+            params: DVector::zeros(per_camera * free.len()),
+            tracks,
+            weights,
+            points,
+            rows,
+            valid: true,
+        })
+    }
+
+    /// Refuses when a moving camera's parameters are barely constrained by the
+    /// keypoints (conditional standard deviations over the limits).
+    fn check_constrained(&self) -> Result<(), RigFitError> {
+        let Some(jacobian) = self.jacobian() else {
+            return Err(RigFitError::Degenerate {
+                reason: "the keypoints do not project into the cameras".into(),
+            });
+        };
+        let information = jacobian.transpose() * &jacobian;
+        for (camera, slot) in self.slot.iter().enumerate() {
+            let Some(slot) = slot else { continue };
+            let block = information
+                .view(
+                    (slot * self.per_camera, slot * self.per_camera),
+                    (POSE_PARAMETERS, POSE_PARAMETERS),
+                )
+                .clone_owned();
+            let covariance = block.try_inverse();
+            let distance = self.mean_distance(camera);
+            let constrained = covariance.is_some_and(|c| {
+                let rotation_sd = (0..3).map(|i| c[(i, i)]).fold(0.0, f64::max).sqrt();
+                let position_sd = (3..6).map(|i| c[(i, i)]).fold(0.0, f64::max).sqrt();
+                rotation_sd.to_degrees() <= MAX_ROTATION_SD_DEG
+                    && position_sd <= MAX_POSITION_SD_FRACTION * distance
+            });
+            if !constrained {
+                return Err(RigFitError::Degenerate {
+                    reason: format!(
+                        "the keypoints do not constrain the pose of {} (too few, too close together, or in a line)",
+                        self.base[camera].name()
+                    ),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    fn mean_distance(&self, camera: usize) -> f64 {
+        let centre = self.base[camera].centre_in_world();
+        let distances: Vec<f64> = self
+            .points
+            .iter()
+            .flatten()
+            .map(|p| (p - centre).norm())
+            .collect();
+        distances.iter().sum::<f64>() / distances.len().max(1) as f64
+    }
+
+    fn camera_at(&self, camera: usize) -> Result<Camera, RigFitError> {
+        let Some(slot) = self.slot[camera] else {
+            return Ok(self.base[camera].clone());
+        };
+        let p = self.params.rows(slot * self.per_camera, self.per_camera);
+        let rotation = Rotation3::new(Vector3::new(p[0], p[1], p[2])).into_inner();
+        let base = &self.base[camera];
+        let mut spec = base.to_spec();
+        let r = rotation * base.rotation_camera_from_world();
+        spec.rotation = Some(std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)])));
+        spec.translation = (rotation * base.translation_camera_from_world()
+            + Vector3::new(p[3], p[4], p[5]))
+        .into();
+        if self.per_camera > POSE_PARAMETERS {
+            let scale = p[POSE_PARAMETERS].exp();
+            for row in spec.intrinsics.iter_mut().take(2) {
+                row[0] *= scale;
+                row[1] *= scale;
+            }
+        }
+        Camera::from_spec(&spec).map_err(|source| RigFitError::Camera {
+            camera: base.name().to_string(),
+            source,
+        })
+    }
+
+    /// Whitened sighting: `sqrt(w) / σ` per axis.
+    fn scale_of(&self, track: usize, sighting: usize) -> Vector2<f64> {
+        let s = &self.tracks[track].sightings[sighting];
+        s.sigma.map(|v| self.weights[track][sighting].sqrt() / v)
+    }
+}
+
+impl LeastSquaresProblem<f64, Dyn, Dyn> for Projected<'_> {
+    type ResidualStorage = Owned<f64, Dyn>;
+    type JacobianStorage = Owned<f64, Dyn, Dyn>;
+    type ParameterStorage = Owned<f64, Dyn>;
+
+    fn set_params(&mut self, x: &DVector<f64>) {
+        self.params.copy_from(x);
+        let cameras: Result<Vec<Camera>, _> =
+            (0..self.base.len()).map(|c| self.camera_at(c)).collect();
+        match cameras {
+            Ok(cameras) => {
+                self.current = cameras;
+                self.valid = true;
+            }
+            Err(_) => {
+                self.valid = false;
+                return;
+            }
+        }
+        for (i, track) in self.tracks.iter().enumerate() {
+            let start = self.points[i];
+            if let Some((point, _)) = solve_point(
+                &self.current,
+                track,
+                |_| true,
+                start,
+                Some(&self.weights[i]),
+            ) {
+                self.points[i] = Some(point);
+            }
+        }
+    }
+
+    fn params(&self) -> DVector<f64> {
+        self.params.clone()
+    }
+
+    fn residuals(&self) -> Option<DVector<f64>> {
+        if !self.valid {
+            return None;
+        }
+        let mut residuals = DVector::zeros(self.rows);
+        let mut row = 0;
+        for (i, track) in self.tracks.iter().enumerate() {
+            for (k, s) in track.sightings.iter().enumerate() {
+                if let Some(point) = self.points[i] {
+                    if self.weights[i][k] > 0.0 {
+                        let (pixel, _, _) = projection(&self.current[s.camera], &point)?;
+                        let r = (s.pixel - pixel).component_mul(&self.scale_of(i, k));
+                        residuals[row] = r.x;
+                        residuals[row + 1] = r.y;
+                    }
+                }
+                row += 2;
+            }
+        }
+        Some(residuals)
+    }
+
+    fn jacobian(&self) -> Option<DMatrix<f64>> {
+        if !self.valid {
+            return None;
+        }
+        let columns = self.params.len();
+        let mut jacobian = DMatrix::zeros(self.rows, columns);
+        let mut row = 0;
+        for (i, track) in self.tracks.iter().enumerate() {
+            let count = track.sightings.len();
+            let Some(point) = self.points[i] else {
+                row += 2 * count;
+                continue;
+            };
+            let mut d_point = DMatrix::zeros(2 * count, 3);
+            for (k, s) in track.sightings.iter().enumerate() {
+                if !(self.weights[i][k] > 0.0) {
+                    continue;
+                }
+                let camera = &self.current[s.camera];
+                let (pixel, d_world, d_camera) = projection(camera, &point)?;
+                let scale = Matrix2::from_diagonal(&self.scale_of(i, k));
+                // residual = observed − predicted: derivatives are negated.
+                d_point
+                    .view_mut((2 * k, 0), (2, 3))
+                    .copy_from(&(-(scale * d_world)));
+                if let Some(slot) = self.slot[s.camera] {
+                    let start = slot * self.per_camera;
+                    let pose = pose_jacobian(&d_camera, &camera.point_in_camera(&point));
+                    jacobian
+                        .view_mut((row + 2 * k, start), (2, POSE_PARAMETERS))
+                        .copy_from(&(-(scale * pose)));
+                    if self.per_camera > POSE_PARAMETERS {
+                        let intrinsics = camera.intrinsics();
+                        let d_focal =
+                            -(scale * (pixel - Vector2::new(intrinsics.cx, intrinsics.cy)));
+                        jacobian
+                            .view_mut((row + 2 * k, start + POSE_PARAMETERS), (2, 1))
+                            .copy_from(&d_focal);
+                    }
+                }
+            }
+            let normal: Matrix3<f64> = (d_point.transpose() * &d_point)
+                .fixed_view::<3, 3>(0, 0)
+                .into();
+            if let Some(inverse) = normal.try_inverse() {
+                let block = jacobian.rows(row, 2 * count).clone_owned();
+                let projected_out = &d_point
+                    * (DMatrix::from_column_slice(3, 3, inverse.as_slice())
+                        * (d_point.transpose() * &block));
+                jacobian
+                    .rows_mut(row, 2 * count)
+                    .copy_from(&(block - projected_out));
+            }
+            row += 2 * count;
+        }
+        Some(jacobian)
+    }
+}
+
+/// `point ↦ scale · rotation · point + translation` of the world frame.
+struct Similarity {
+    scale: f64,
+    rotation: Matrix3<f64>,
+    translation: Vector3<f64>,
+}
+
+impl Similarity {
+    /// The similarity taking the rig `from` onto `to`: the rotation that best aligns
+    /// the cameras' orientations (their chordal mean), then the scale and shift that
+    /// best align their centres. Orientations fix the axes far better than centres,
+    /// whose depth along the optical axis is the least determined coordinate.
+    fn aligning(from: &[Camera], to: &[Camera]) -> Self {
+        let sum = from.iter().zip(to).fold(Matrix3::zeros(), |s, (a, b)| {
+            s + b.rotation_camera_from_world().transpose() * a.rotation_camera_from_world()
+        });
+        let svd = sum.svd(true, true);
+        let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
+            return Similarity::identity();
+        };
+        let mut sign = Matrix3::identity();
+        if (u * v_t).determinant() < 0.0 {
+            sign[(2, 2)] = -1.0;
+        }
+        let rotation = u * sign * v_t;
+        let count = from.len() as f64;
+        let rotated: Vec<Vector3<f64>> = from
+            .iter()
+            .map(|c| rotation * c.centre_in_world())
+            .collect();
+        let mean_from = rotated.iter().fold(Vector3::zeros(), |s, c| s + c) / count;
+        let mean_to = to
+            .iter()
+            .fold(Vector3::zeros(), |s, c| s + c.centre_in_world())
+            / count;
+        let (mut covariance, mut variance) = (0.0, 0.0);
+        for (a, b) in rotated.iter().zip(to) {
+            let da = a - mean_from;
+            covariance += da.dot(&(b.centre_in_world() - mean_to));
+            variance += da.norm_squared();
+        }
+        let scale = if variance > 0.0 {
+            covariance / variance
+        } else {
+            1.0
+        };
+        Similarity {
+            scale,
+            rotation,
+            translation: mean_to - scale * mean_from,
+        }
+    }
+
+    fn identity() -> Self {
+        Similarity {
+            scale: 1.0,
+            rotation: Matrix3::identity(),
+            translation: Vector3::zeros(),
+        }
+    }
+
+    fn apply(&self, point: &Vector3<f64>) -> Vector3<f64> {
+        self.scale * self.rotation * point + self.translation
+    }
+
+    /// The same camera in the mapped world: `R' = R Qᵀ`, `t' = s t − R Qᵀ d`.
+    fn apply_to_camera(&self, camera: &Camera) -> Result<Camera, RigFitError> {
+        let r = camera.rotation_camera_from_world() * self.rotation.transpose();
+        let t = self.scale * camera.translation_camera_from_world() - r * self.translation;
+        let mut spec = camera.to_spec();
+        spec.rotation = Some(std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)])));
+        spec.translation = t.into();
+        Camera::from_spec(&spec).map_err(|source| RigFitError::Camera {
+            camera: camera.name().to_string(),
+            source,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::testing::*;
+    use super::super::Verdict;
+    use super::*;
+
+    fn angle_between(a: &Camera, b: &Camera) -> f64 {
+        let relative = a.rotation_camera_from_world() * b.rotation_camera_from_world().transpose();
+        Rotation3::from_matrix_unchecked(relative)
+            .angle()
+            .to_degrees()
+    }
+
+    #[test]
+    fn a_bumped_camera_is_put_back() {
+        let truth = ring(4);
+        let frames = observe(&truth, &motion(120, 17), 3.0, 0.03, &mut Rng(21));
+        let mut believed = truth.clone();
+        believed[1] = bumped(
+            &truth[1],
+            Vector3::new(1.0, -0.5, 0.3),
+            2.5,
+            Vector3::new(40.0, -60.0, 20.0),
+        );
+        let result = refine_rig(&believed, &frames, &RefineOptions::default()).expect("refined");
+        assert!(result.applied, "{:?}", result.reason);
+        assert_eq!(result.health_before[1].verdict, Verdict::Off);
+        assert!(
+            result.health_after.iter().all(|h| h.verdict == Verdict::Ok),
+            "{:#?}",
+            result.health_after
+        );
+        let refined = &result.cameras[1];
+        assert!(
+            angle_between(refined, &truth[1]) < 0.1,
+            "{}",
+            angle_between(refined, &truth[1])
+        );
+        let moved = (refined.centre_in_world() - truth[1].centre_in_world()).norm();
+        assert!(moved < 5.0, "{moved} mm");
+        for c in [0, 2, 3] {
+            assert_eq!(
+                result.cameras[c].to_spec(),
+                believed[c].to_spec(),
+                "fixed cameras do not move"
+            );
+            assert!(!result.changes[c].refined);
+        }
+        assert!(result.robust_cost_after < result.robust_cost_before);
+        assert!(result.reprojection_px_after < result.reprojection_px_before);
+    }
+
+    #[test]
+    fn an_untouched_rig_refined_in_full_barely_moves() {
+        let truth = ring(4);
+        let frames = observe(&truth, &motion(100, 17), 3.0, 0.02, &mut Rng(5));
+        let options = RefineOptions {
+            free: FreeCameras::All,
+            focal: false,
+        };
+        let result = refine_rig(&truth, &frames, &options).expect("refined");
+        // With every camera free, a rotation of one camera and a sideways shift of
+        // θ·distance nearly cancel over a body-sized volume: 100 frames at 3 px pin
+        // that mode to a few hundredths of a degree and a few mm, not better.
+        for change in &result.changes {
+            assert!(change.rotation_deg < 0.08, "{change:?}");
+            assert!(change.position < 4.0, "{change:?}");
+        }
+        let flagged = refine_rig(&truth, &frames, &RefineOptions::default()).expect("refined");
+        assert!(!flagged.applied);
+        assert_eq!(
+            flagged.reason.as_deref(),
+            Some("no camera is flagged: nothing to refine")
+        );
+    }
+
+    #[test]
+    fn a_focal_length_error_is_found_with_the_focal_option() {
+        let truth = ring(4);
+        let frames = observe(&truth, &motion(100, 17), 2.0, 0.0, &mut Rng(9));
+        let mut believed = truth.clone();
+        let mut spec = truth[3].to_spec();
+        spec.intrinsics[0][0] *= 1.03;
+        spec.intrinsics[1][1] *= 1.03;
+        believed[3] = Camera::from_spec(&spec).expect("camera");
+        let options = RefineOptions {
+            free: FreeCameras::Named(vec!["cam03".into()]),
+            focal: true,
+        };
+        let result = refine_rig(&believed, &frames, &options).expect("refined");
+        let fx = result.cameras[3].intrinsics().fx;
+        assert!((fx / truth[3].intrinsics().fx - 1.0).abs() < 0.003, "{fx}");
+    }
+
+    #[test]
+    fn bad_takes_are_refused_with_the_reason() {
+        let truth = ring(4);
+        let few = observe(&truth, &motion(5, 17), 2.0, 0.0, &mut Rng(1));
+        assert!(matches!(
+            refine_rig(&truth, &few, &RefineOptions::default()),
+            Err(RigFitError::TooFewFrames {
+                frames: 5,
+                required: MIN_FRAMES
+            })
+        ));
+        let line: Vec<Vec<Vector3<f64>>> = (0..30)
+            .map(|f| {
+                (0..17)
+                    .map(|j| Vector3::new(0.0, 0.0, 100.0 * j as f64 + f as f64 * 0.01))
+                    .collect()
+            })
+            .collect();
+        let frames = observe(&truth, &line, 2.0, 0.0, &mut Rng(2));
+        let error = refine_rig(
+            &truth,
+            &frames,
+            &RefineOptions {
+                free: FreeCameras::All,
+                focal: false,
+            },
+        )
+        .expect_err("a line");
+        assert!(error.to_string().contains("line"), "{error}");
+        let mut blind = observe(&truth, &motion(30, 17), 2.0, 0.0, &mut Rng(3));
+        for frame in &mut blind {
+            frame[2].keypoints.iter_mut().for_each(|k| *k = None);
+        }
+        let error = refine_rig(
+            &truth,
+            &blind,
+            &RefineOptions {
+                free: FreeCameras::Named(vec!["cam02".into()]),
+                focal: false,
+            },
+        )
+        .expect_err("no observations");
+        assert!(
+            matches!(
+                error,
+                RigFitError::TooFewObservations {
+                    observations: 0,
+                    ..
+                }
+            ),
+            "{error}"
+        );
+        let error = refine_rig(
+            &truth,
+            &blind,
+            &RefineOptions {
+                free: FreeCameras::Named(vec!["cam9".into()]),
+                focal: false,
+            },
+        )
+        .expect_err("unknown camera");
+        assert!(error.to_string().contains("cam9"));
+    }
+}
