@@ -17,6 +17,7 @@ pub mod estimator;
 pub mod eval;
 pub mod models;
 pub mod pipeline;
+pub mod rigfile;
 pub mod rigfit;
 pub mod rigs;
 pub mod runtime;

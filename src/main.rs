@@ -45,6 +45,54 @@ enum Command {
     /// per method and corruption type, the camera scaling, the aniposelib and load
     /// figures; a JSON report, Markdown headline and PNG charts.
     Eval(EvalArgs),
+    /// Rig health and refinement from a take: each camera's verdict (ok, suspect,
+    /// off) from the person in view, and a bundle adjustment of the extrinsics
+    /// (optionally focal lengths) written as a calibration file.
+    RefineRig(RefineRigArgs),
+}
+
+/// The calibration file of an offline command.
+#[derive(Args)]
+struct CalibrationArgs {
+    /// Calibration file: any format `PUT /v1/rigs` reads.
+    #[arg(long)]
+    calibration: PathBuf,
+    /// Calibration format (native, pose2sim, anipose, qualisys, easymocap, opencv, panoptic); guessed when absent.
+    #[arg(long)]
+    format: Option<String>,
+}
+
+#[derive(Args)]
+struct RefineRigArgs {
+    /// A take folder (one video or image folder per camera, as `run` reads), a
+    /// `upose3d run` result (`<name>.json`), or a `/v1/triangulate` request body.
+    #[arg(long)]
+    input: PathBuf,
+    #[command(flatten)]
+    calibration: CalibrationArgs,
+    /// Where to write the refined calibration: `.toml` (anipose / Pose2Sim) or
+    /// `.json` (native). Written only when the refinement lowers the robust cost.
+    #[arg(long)]
+    out: PathBuf,
+    /// Cameras the refinement may move: `flagged` (off or suspect), `all`, or names
+    /// separated by commas.
+    #[arg(long, default_value = "flagged")]
+    cameras: String,
+    /// Also refine one focal-length scale per moving camera.
+    #[arg(long)]
+    focal: bool,
+    /// Also write the whole report (health before and after, changes, costs) as JSON.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Take folders: stop after this many frames.
+    #[arg(long)]
+    max_frames: Option<usize>,
+    #[arg(long, default_value = "models")]
+    models: PathBuf,
+    #[arg(long, env = "UPOSE3D_ORT_LIB")]
+    ort_lib: Option<PathBuf>,
+    #[arg(long, default_value_t = 2)]
+    intra_threads: usize,
 }
 
 #[derive(Args)]
@@ -125,12 +173,8 @@ struct RunArgs {
     /// or by the number in the name (cam_01 ↔ cam01.mp4).
     #[arg(long)]
     input: PathBuf,
-    /// Calibration file: any format `PUT /v1/rigs` reads.
-    #[arg(long)]
-    calibration: PathBuf,
-    /// Calibration format (native, pose2sim, anipose, qualisys, easymocap, opencv, panoptic); guessed when absent.
-    #[arg(long)]
-    format: Option<String>,
+    #[command(flatten)]
+    calibration: CalibrationArgs,
     /// Output folder.
     #[arg(long)]
     out: PathBuf,
@@ -169,20 +213,23 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Run(args) => runtime.block_on(run(args))?,
         Command::Eval(args) => runtime.block_on(eval(args))?,
+        Command::RefineRig(args) => runtime.block_on(refine_rig(args))?,
     }
     Ok(())
 }
 
-async fn run(args: RunArgs) -> anyhow::Result<()> {
-    let started = Instant::now();
-    let bytes = std::fs::read(&args.calibration)
-        .with_context(|| format!("reading {}", args.calibration.display()))?;
-    let file_name = args
-        .calibration
+/// The calibration file's cameras (format given or guessed), with a warning when
+/// it does not state its units.
+fn read_calibration(
+    path: &std::path::Path,
+    format: Option<&str>,
+) -> anyhow::Result<Vec<upose3d::camera::CameraSpec>> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let file_name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let format = match &args.format {
+    let format = match format {
         Some(name) => CalibFormat::from_name(name)?,
         None => CalibFormat::guess(&file_name, &bytes)
             .context("cannot tell the calibration format; give --format")?,
@@ -195,8 +242,27 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
             format.name()
         );
     }
-    let cameras = cameras_from_specs(&specs)?;
-    let sources = take::match_sources(&args.input, &cameras)?;
+    Ok(specs)
+}
+
+/// A take folder's 2D: every camera matched to its video or image folder, BlazePose
+/// with tracking over every frame, the mirror check; the frame rate (`fps`, else the
+/// first video's, else 30); the stage's seconds in `timing_s`.
+async fn estimate_take_folder(
+    input: &std::path::Path,
+    specs: &[upose3d::camera::CameraSpec],
+    pipeline: &Pipeline,
+    models: &std::path::Path,
+    max_frames: Option<usize>,
+    fps: Option<f64>,
+    timing_s: &mut BTreeMap<String, f64>,
+) -> anyhow::Result<(
+    std::sync::Arc<upose3d::estimator::BlazePose>,
+    Vec<take::Frame2d>,
+    f64,
+)> {
+    let cameras = cameras_from_specs(specs)?;
+    let sources = take::match_sources(input, &cameras)?;
     for (camera, source) in cameras.iter().zip(&sources) {
         let what = match source {
             FrameSource::Video(p) => p.display().to_string(),
@@ -204,37 +270,21 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         };
         eprintln!("  {} ← {what}", camera.name());
     }
-
-    let load_started = Instant::now();
-    let pipeline = offline_pipeline(
-        &args.models,
-        args.ort_lib.as_deref(),
-        args.intra_threads,
-        (None, None, None),
-        (None, None),
-    )?;
     let blazepose = pipeline.blazepose().flatten().cloned().with_context(|| {
         format!(
             "{} has no BlazePose detector and landmark model",
-            args.models.display()
+            models.display()
         )
     })?;
-    let mut timing_s = BTreeMap::new();
-    timing_s.insert(
-        "load_models".to_string(),
-        load_started.elapsed().as_secs_f64(),
-    );
-
     let total = sources.iter().find_map(|s| match s {
         FrameSource::Video(p) => take::ffprobe_frames(p),
         FrameSource::Images(p) => Some(p.len()),
     });
-    let total = match (total, args.max_frames) {
+    let total = match (total, max_frames) {
         (Some(t), Some(m)) => Some(t.min(m)),
         (t, m) => t.or(m),
     };
-    let frame_rate = args
-        .fps
+    let frame_rate = fps
         .or_else(|| {
             sources.iter().find_map(|s| match s {
                 FrameSource::Video(p) => take::ffprobe_rate(p),
@@ -248,11 +298,10 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         .collect::<Result<Vec<_>, _>>()?;
     let two_d_started = Instant::now();
     let mirror = MirrorCheck::new(&cameras, &blazepose.joints);
-    let take_2d =
-        take::estimate_take_2d(&blazepose, &mirror, &mut readers, args.max_frames, |done| {
-            progress(done, total, two_d_started.elapsed().as_secs_f64())
-        })
-        .await?;
+    let take_2d = take::estimate_take_2d(&blazepose, &mirror, &mut readers, max_frames, |done| {
+        progress(done, total, two_d_started.elapsed().as_secs_f64())
+    })
+    .await?;
     eprintln!();
     let relabelled: usize = take_2d.mirrored_views.iter().map(|(_, v)| v.len()).sum();
     if relabelled > 0 {
@@ -261,15 +310,46 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
             take_2d.mirrored_views.len()
         );
     }
-    let frames_2d = take_2d.frames;
     drop(readers);
-    if frames_2d.is_empty() {
-        bail!("no frame was read from {}", args.input.display());
+    if take_2d.frames.is_empty() {
+        bail!("no frame was read from {}", input.display());
     }
     timing_s.insert(
         "estimate_2d".to_string(),
         two_d_started.elapsed().as_secs_f64(),
     );
+    Ok((blazepose, take_2d.frames, frame_rate))
+}
+
+async fn run(args: RunArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let specs = read_calibration(
+        &args.calibration.calibration,
+        args.calibration.format.as_deref(),
+    )?;
+    let load_started = Instant::now();
+    let pipeline = offline_pipeline(
+        &args.models,
+        args.ort_lib.as_deref(),
+        args.intra_threads,
+        (None, None, None),
+        (None, None),
+    )?;
+    let mut timing_s = BTreeMap::new();
+    timing_s.insert(
+        "load_models".to_string(),
+        load_started.elapsed().as_secs_f64(),
+    );
+    let (blazepose, frames_2d, frame_rate) = estimate_take_folder(
+        &args.input,
+        &specs,
+        &pipeline,
+        &args.models,
+        args.max_frames,
+        args.fps,
+        &mut timing_s,
+    )
+    .await?;
 
     let name = args.name.clone().unwrap_or_else(|| {
         args.input
@@ -312,10 +392,104 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         100.0 * answered as f64 / (output.frames.len() * joints).max(1) as f64,
         started.elapsed().as_secs_f64()
     );
+    for health in output.rig_health.iter().filter(|h| h.is_flagged()) {
+        eprintln!(
+            "  camera {} looks {:?}: {:.1} px systematic ({:.1} sigma), pose error {:.2}°; try upose3d refine-rig",
+            health.camera, health.verdict, health.systematic_px, health.ratio, health.pose_error.rotation_deg
+        );
+    }
     eprintln!(
         "wrote {} and {}",
         args.out.join(format!("{name}.json")).display(),
         args.out.join(format!("{name}.trc")).display()
+    );
+    Ok(())
+}
+
+async fn refine_rig(args: RefineRigArgs) -> anyhow::Result<()> {
+    use upose3d::rigfit::{FreeCameras, RefineOptions};
+    let started = Instant::now();
+    let specs = read_calibration(
+        &args.calibration.calibration,
+        args.calibration.format.as_deref(),
+    )?;
+    let clip = if args.input.is_dir() {
+        let pipeline = offline_pipeline(
+            &args.models,
+            args.ort_lib.as_deref(),
+            args.intra_threads,
+            (None, None, None),
+            (None, None),
+        )?;
+        let mut timing_s = BTreeMap::new();
+        let (blazepose, frames_2d, _) = estimate_take_folder(
+            &args.input,
+            &specs,
+            &pipeline,
+            &args.models,
+            args.max_frames,
+            None,
+            &mut timing_s,
+        )
+        .await?;
+        take::take_clip(
+            &specs,
+            &blazepose.joints,
+            &frames_2d,
+            upose3d::triangulate::mle::Solver3d::Newton,
+        )?
+    } else {
+        upose3d::rigfile::clip_from_json(&args.input, &specs)?
+    };
+    let free = match args.cameras.as_str() {
+        "flagged" => FreeCameras::Flagged,
+        "all" => FreeCameras::All,
+        names => FreeCameras::Named(names.split(',').map(|n| n.trim().to_string()).collect()),
+    };
+    let options = RefineOptions {
+        free,
+        focal: args.focal,
+    };
+    let units = clip.units.clone();
+    let refinement = upose3d::pipeline::refine_clip(clip, options).await?;
+    eprintln!(
+        "health before ({} frames, {} keypoints):",
+        refinement.frames, refinement.observations
+    );
+    for line in
+        upose3d::rigfile::summary_lines(&refinement.health_before, &refinement.changes, &units)
+    {
+        eprintln!("{line}");
+    }
+    let report = upose3d::rigfile::RefineReport::from_refinement(&refinement, &specs);
+    if let Some(path) = &args.report {
+        std::fs::write(path, serde_json::to_vec_pretty(&report)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    if !refinement.applied {
+        eprintln!(
+            "rig unchanged: {}; {} not written ({:.1} s)",
+            refinement.reason.as_deref().unwrap_or("no improvement"),
+            args.out.display(),
+            started.elapsed().as_secs_f64()
+        );
+        return Ok(());
+    }
+    eprintln!("health after:");
+    for line in
+        upose3d::rigfile::summary_lines(&refinement.health_after, &refinement.changes, &units)
+    {
+        eprintln!("{line}");
+    }
+    upose3d::rigfile::write_calibration(&args.out, &report.cameras)?;
+    eprintln!(
+        "robust cost {:.1} → {:.1}, mean reprojection error {:.2} → {:.2} px; wrote {} ({:.1} s)",
+        refinement.robust_cost_before,
+        refinement.robust_cost_after,
+        refinement.reprojection_px_before,
+        refinement.reprojection_px_after,
+        args.out.display(),
+        started.elapsed().as_secs_f64()
     );
     Ok(())
 }

@@ -1,7 +1,9 @@
 //! Registered rigs: named sets of calibrated cameras that requests refer to by id.
 //! They live in memory and in `<data-dir>/rigs/<id>.json`, written atomically
 //! (temporary file, fsync, rename, fsync of the folder), so a crash at any moment
-//! leaves either the old or the new rig, never a broken file.
+//! leaves either the old or the new rig, never a broken file. Every write makes a
+//! new version; the versions it replaced are kept in `<id>.versions/<N>.json`
+//! (the last `MAX_KEPT_VERSIONS`).
 
 use std::collections::BTreeMap;
 use std::fs::{self, File};
@@ -22,6 +24,9 @@ pub const MAX_RIGS: usize = 1000;
 const RIGS_FOLDER: &str = "rigs";
 const RIG_EXTENSION: &str = "json";
 const TEMP_SUFFIX: &str = ".tmp";
+const VERSIONS_SUFFIX: &str = ".versions";
+/// Replaced versions kept per rig (older ones are removed).
+pub const MAX_KEPT_VERSIONS: u64 = 100;
 
 #[derive(Debug, Error)]
 pub enum RigError {
@@ -29,6 +34,12 @@ pub enum RigError {
     InvalidId { id: String },
     #[error("no rig `{id}` is registered")]
     NotFound { id: String },
+    #[error("rig `{id}` has no version {version} (current: {current}; the last {MAX_KEPT_VERSIONS} are kept)")]
+    NoVersion {
+        id: String,
+        version: u64,
+        current: u64,
+    },
     #[error("{field}: {message}")]
     InvalidCameras { field: String, message: String },
     #[error("the server already stores {MAX_RIGS} rigs; delete one first")]
@@ -42,6 +53,13 @@ pub enum RigError {
 pub struct Rig {
     pub id: String,
     pub cameras: Vec<CameraSpec>,
+    /// 1 for the first write, one more for each write since.
+    #[serde(default = "first_version")]
+    pub version: u64,
+}
+
+fn first_version() -> u64 {
+    1
 }
 
 pub struct RigStore {
@@ -96,6 +114,9 @@ impl RigStore {
         {
             let path = entry.path();
             let name = entry.file_name().to_string_lossy().into_owned();
+            if path.is_dir() {
+                continue;
+            }
             if name.ends_with(TEMP_SUFFIX) {
                 let _ = fs::remove_file(&path);
                 continue;
@@ -119,14 +140,48 @@ impl RigStore {
         self.folder.join(format!("{id}.{RIG_EXTENSION}"))
     }
 
+    fn versions_of(&self, id: &str) -> PathBuf {
+        self.folder.join(format!("{id}{VERSIONS_SUFFIX}"))
+    }
+
     pub fn get(&self, id: &str) -> Result<Vec<CameraSpec>, RigError> {
+        self.get_rig(id).map(|r| r.cameras)
+    }
+
+    /// The current version of a rig.
+    pub fn get_rig(&self, id: &str) -> Result<Rig, RigError> {
         if !valid_rig_id(id) {
             return Err(RigError::InvalidId { id: id.to_string() });
         }
         let rigs = self.rigs.read().unwrap_or_else(PoisonError::into_inner);
         rigs.get(id)
-            .map(|r| r.cameras.clone())
+            .cloned()
             .ok_or_else(|| RigError::NotFound { id: id.to_string() })
+    }
+
+    /// Version `version` of a rig: the current one, or a replaced one kept on disk.
+    pub fn get_version(&self, id: &str, version: u64) -> Result<Rig, RigError> {
+        let current = self.get_rig(id)?;
+        if version == current.version {
+            return Ok(current);
+        }
+        let missing = || RigError::NoVersion {
+            id: id.to_string(),
+            version,
+            current: current.version,
+        };
+        if version == 0 || version > current.version {
+            return Err(missing());
+        }
+        let path = self
+            .versions_of(id)
+            .join(format!("{version}.{RIG_EXTENSION}"));
+        let text = fs::read_to_string(&path).map_err(|_| missing())?;
+        let rig: Rig = serde_json::from_str(&text).map_err(|e| RigError::Io {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        Ok(rig)
     }
 
     pub fn list(&self) -> Vec<Rig> {
@@ -144,18 +199,50 @@ impl RigStore {
             return Err(RigError::InvalidId { id: id.to_string() });
         }
         check_cameras(&cameras)?;
+        Ok(self.put_version(id, cameras)?.1)
+    }
+
+    /// Stores the rig as its next version, keeping the replaced one; the stored rig
+    /// and whether it is new.
+    pub fn put_version(&self, id: &str, cameras: Vec<CameraSpec>) -> Result<(Rig, bool), RigError> {
+        if !valid_rig_id(id) {
+            return Err(RigError::InvalidId { id: id.to_string() });
+        }
+        check_cameras(&cameras)?;
+        let mut rigs = self.rigs.write().unwrap_or_else(PoisonError::into_inner);
+        let previous = rigs.get(id).cloned();
+        if previous.is_none() && rigs.len() >= MAX_RIGS {
+            return Err(RigError::Full);
+        }
+        if let Some(previous) = &previous {
+            self.keep_version(previous)?;
+        }
         let rig = Rig {
             id: id.to_string(),
             cameras,
+            version: previous.as_ref().map_or(1, |p| p.version + 1),
         };
-        let mut rigs = self.rigs.write().unwrap_or_else(PoisonError::into_inner);
-        let created = !rigs.contains_key(id);
-        if created && rigs.len() >= MAX_RIGS {
-            return Err(RigError::Full);
-        }
         write_atomically(&self.path_of(id), &rig)?;
-        rigs.insert(id.to_string(), rig);
-        Ok(created)
+        rigs.insert(id.to_string(), rig.clone());
+        Ok((rig, previous.is_none()))
+    }
+
+    /// Writes a replaced version beside the rig and drops the ones past the limit.
+    fn keep_version(&self, rig: &Rig) -> Result<(), RigError> {
+        let folder = self.versions_of(&rig.id);
+        fs::create_dir_all(&folder).map_err(|e| io_error(&folder, e))?;
+        write_atomically(
+            &folder.join(format!("{}.{RIG_EXTENSION}", rig.version)),
+            rig,
+        )?;
+        if rig.version > MAX_KEPT_VERSIONS {
+            let old = folder.join(format!(
+                "{}.{RIG_EXTENSION}",
+                rig.version - MAX_KEPT_VERSIONS
+            ));
+            let _ = fs::remove_file(old);
+        }
+        Ok(())
     }
 
     pub fn delete(&self, id: &str) -> Result<(), RigError> {
@@ -168,6 +255,10 @@ impl RigStore {
         }
         let path = self.path_of(id);
         fs::remove_file(&path).map_err(|e| io_error(&path, e))?;
+        let versions = self.versions_of(id);
+        if versions.exists() {
+            fs::remove_dir_all(&versions).map_err(|e| io_error(&versions, e))?;
+        }
         sync_folder(&self.folder)?;
         rigs.remove(id);
         Ok(())
@@ -213,6 +304,57 @@ fn sync_folder(folder: &Path) -> Result<(), RigError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn cameras(x: f64) -> Vec<CameraSpec> {
+        let camera = |name: &str, ry: f64| {
+            serde_json::from_value(
+                serde_json::json!({"name": name, "width": 640, "height": 480,
+                "K": [[500.0, 0.0, 319.5], [0.0, 500.0, 239.5], [0.0, 0.0, 1.0]],
+                "rvec": [0.0, ry, 0.0], "t": [x, 0.0, 3.0]}),
+            )
+            .expect("camera")
+        };
+        vec![camera("a", 0.0), camera("b", 0.3)]
+    }
+
+    #[test]
+    fn every_write_is_a_version_and_replaced_ones_are_kept_across_a_restart() {
+        let dir = tempfile::tempdir().expect("dir");
+        let store = RigStore::open(dir.path()).expect("store");
+        assert_eq!(
+            store
+                .put_version("lab", cameras(1.0))
+                .expect("v1")
+                .0
+                .version,
+            1
+        );
+        assert_eq!(
+            store
+                .put_version("lab", cameras(2.0))
+                .expect("v2")
+                .0
+                .version,
+            2
+        );
+        let store = RigStore::open(dir.path()).expect("reopened");
+        assert_eq!(store.get_rig("lab").expect("current").version, 2);
+        assert_eq!(
+            store.get_version("lab", 1).expect("v1").cameras[0].translation[0],
+            1.0
+        );
+        assert_eq!(
+            store.get_version("lab", 2).expect("v2").cameras[0].translation[0],
+            2.0
+        );
+        assert!(matches!(
+            store.get_version("lab", 3),
+            Err(RigError::NoVersion { current: 2, .. })
+        ));
+        assert_eq!(store.list().len(), 1, "version folders are not rigs");
+        store.delete("lab").expect("deleted");
+        assert!(!dir.path().join("rigs/lab.versions").exists());
+    }
 
     #[test]
     fn rig_ids_cannot_escape_the_folder() {

@@ -454,3 +454,44 @@ pub struct PosesResponse {
     pub warnings: Vec<String>,
     pub timing_ms: BTreeMap<String, f64>,
 }
+
+/// `POST /v1/rigs/{id}/refine`: the 2D keypoints of a take (frames as in
+/// `/v1/triangulate`, cameras of the rig named in the path).
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RefineRequest {
+    /// Joint names, the order of every keypoint list.
+    pub joints: Vec<String>,
+    /// Synchronized frames of the take (at least 10 with keypoints in two views).
+    pub frames: Vec<FrameInput>,
+    #[serde(default)]
+    pub options: RefineRequestOptions,
+}
+
+/// What the refinement may change.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RefineRequestOptions {
+    /// `"flagged"` (default: the cameras judged off or suspect), `"all"`, or a list
+    /// of camera names.
+    #[serde(default)]
+    #[schema(value_type = Object)]
+    pub cameras: CameraSelection,
+    /// Also refine one focal-length scale per moving camera.
+    #[serde(default)]
+    pub focal: bool,
+}
+
+/// `"flagged"`, `"all"` or camera names.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(untagged)]
+pub enum CameraSelection {
+    Keyword(String),
+    Names(Vec<String>),
+}
+
+impl Default for CameraSelection {
+    fn default() -> Self {
+        CameraSelection::Keyword("flagged".into())
+    }
+}

@@ -17,6 +17,7 @@ use thiserror::Error;
 use crate::camera::{cameras_from_specs, Camera, CameraSpec};
 use crate::estimator::{BlazePose, Keypoint2d, MirrorCheck, Tracker, ViewPose};
 use crate::pipeline::{relabel_mirrored, rig_units, Clip, Pipeline, DEFAULT_KEYPOINT_SCORE};
+use crate::rigfit::CameraHealth;
 use crate::schema::{FrameOutput, Method, TriangulateOptions};
 use crate::triangulate::mle::{Solver3d, ViewKeypoints, DEFAULT_SIGMA_PX};
 
@@ -334,6 +335,12 @@ pub struct TakeOutput {
     pub frames: Vec<FrameOutput>,
     /// Per frame and camera: the 2D keypoints (`null` where the view had no pose).
     pub keypoints2d: Vec<Vec<Option<Vec<Option<[f64; 2]>>>>>,
+    /// Per frame and camera: each keypoint's sigma, px, `null` where the solve did
+    /// not use it (score under the threshold); with `keypoints2d` the input of
+    /// `upose3d refine-rig`.
+    pub sigma2d: Vec<Vec<Option<Vec<Option<[f64; 2]>>>>>,
+    /// Every camera's health from the take's keypoints (`ok | suspect | off | unknown`).
+    pub rig_health: Vec<CameraHealth>,
     pub timing_s: std::collections::BTreeMap<String, f64>,
 }
 
@@ -476,6 +483,26 @@ pub async fn solve_and_write(
                     .collect()
             })
             .collect(),
+        sigma2d: frames_2d
+            .iter()
+            .map(|frame| {
+                frame
+                    .iter()
+                    .map(|v| {
+                        v.as_ref().map(|kps| {
+                            kps.iter()
+                                .map(|k| {
+                                    k.score
+                                        .is_none_or(|s| s >= KEYPOINT_SCORE)
+                                        .then_some([k.sigma.x, k.sigma.y])
+                                })
+                                .collect()
+                        })
+                    })
+                    .collect()
+            })
+            .collect(),
+        rig_health: solved.health,
         frames: solved.frames,
         timing_s,
     };

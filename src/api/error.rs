@@ -141,6 +141,7 @@ impl ApiError {
             RigError::InvalidId { .. } | RigError::NotFound { .. } => {
                 ApiError::invalid(field, error.to_string())
             }
+            RigError::NoVersion { .. } => ApiError::not_found(error.to_string()),
             RigError::InvalidCameras { field, message } => {
                 ApiError::invalid(field.clone(), message.clone())
             }

@@ -9,6 +9,7 @@ mod middleware;
 pub mod openapi;
 pub mod ops;
 pub mod poses;
+pub mod refine;
 pub mod rigs;
 pub mod triangulate;
 
@@ -125,6 +126,7 @@ fn work_routes(state: &Arc<AppState>) -> Router<Arc<AppState>> {
                 .get(rigs::get_rig)
                 .delete(rigs::delete_rig),
         )
+        .route("/v1/rigs/{id}/refine", post(refine::refine_rig))
         .route_layer(axum::middleware::from_fn_with_state(
             Arc::clone(state),
             middleware::limit_time,

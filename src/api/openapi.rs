@@ -5,7 +5,7 @@ use axum::Json;
 use utoipa::OpenApi;
 
 use super::error::{ErrorBody, ErrorDetail};
-use super::{ops, poses, rigs, triangulate};
+use super::{ops, poses, refine, rigs, triangulate};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -13,7 +13,7 @@ use super::{ops, poses, rigs, triangulate};
     paths(
         ops::live, ops::ready, ops::v2_live, ops::v2_ready, ops::metrics, ops::stats, ops::models,
         openapi_json, triangulate::triangulate, poses::poses,
-        rigs::put_rig, rigs::get_rig, rigs::delete_rig, rigs::list_rigs,
+        rigs::put_rig, rigs::get_rig, rigs::delete_rig, rigs::list_rigs, refine::refine_rig,
     ),
     components(schemas(ErrorBody, ErrorDetail, ops::HealthBody)),
     tags(

@@ -120,29 +120,37 @@ pub async fn put_rig(
     let cameras =
         calib::import(format, &borrowed).map_err(|e| ApiError::invalid("body", e.to_string()))?;
     let store = Arc::clone(&state.rigs);
-    let stored = cameras.clone();
-    let created =
-        tokio::task::spawn_blocking(move || store.put(&id, stored).map(|created| (created, id)))
-            .await
-            .map_err(|e| ApiError::internal(e.to_string()))?;
-    let (created, id) = created.map_err(|e| ApiError::from_rig(e, "id"))?;
+    let (rig, created) = tokio::task::spawn_blocking(move || store.put_version(&id, cameras))
+        .await
+        .map_err(|e| ApiError::internal(e.to_string()))?
+        .map_err(|e| ApiError::from_rig(e, "id"))?;
     let status = if created {
         StatusCode::CREATED
     } else {
         StatusCode::OK
     };
-    Ok((status, Json(Rig { id, cameras })))
+    Ok((status, Json(rig)))
 }
 
-/// Read a rig.
-#[utoipa::path(get, path = "/v1/rigs/{id}", tag = "rigs", params(("id" = String, Path, description = "rig id")),
+#[derive(Debug, Deserialize, IntoParams)]
+pub struct VersionQuery {
+    /// A version of the rig (default: the current one).
+    pub version: Option<u64>,
+}
+
+/// Read a rig (its current version, or `?version=N`).
+#[utoipa::path(get, path = "/v1/rigs/{id}", tag = "rigs", params(("id" = String, Path, description = "rig id"), VersionQuery),
     responses((status = 200, body = Rig), (status = 404, body = ErrorBody)))]
 pub async fn get_rig(
     State(state): State<Arc<AppState>>,
     Path(id): Path<String>,
+    Query(query): Query<VersionQuery>,
 ) -> Result<Json<Rig>, ApiError> {
-    let cameras = state.rigs.get(&id).map_err(not_found)?;
-    Ok(Json(Rig { id, cameras }))
+    let rig = match query.version {
+        None => state.rigs.get_rig(&id),
+        Some(version) => state.rigs.get_version(&id, version),
+    };
+    Ok(Json(rig.map_err(not_found)?))
 }
 
 /// Delete a rig.

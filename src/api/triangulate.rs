@@ -40,7 +40,7 @@ pub async fn triangulate(
         frames: solved.frames,
         temporal_prior: solved.temporal_prior,
         sigma_scale: solved.sigma_scale,
-        warnings: Vec::new(),
+        warnings: solved.warnings,
         timing_ms,
     }))
 }

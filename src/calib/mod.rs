@@ -18,10 +18,13 @@
 
 mod anipose;
 mod easymocap;
+mod export;
 mod native;
 mod opencv_yaml;
 mod panoptic;
 mod qualisys;
+
+pub use export::{export, to_json, to_toml};
 
 use crate::camera::{cameras_from_specs, CameraError, CameraSpec};
 
@@ -201,6 +204,8 @@ pub enum CalibError {
         #[source]
         source: CameraError,
     },
+    #[error("{message}")]
+    Unsupported { message: String },
 }
 
 impl CalibError {

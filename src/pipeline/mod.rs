@@ -17,6 +17,7 @@ mod error;
 mod images;
 mod output;
 mod poses;
+mod rig;
 mod solve;
 mod stage2d;
 
@@ -35,6 +36,7 @@ pub use images::{
 };
 pub use output::null_frames;
 pub use poses::DEFAULT_KEYPOINT_SCORE;
+pub use rig::{clip_health, health_warnings, refine_clip, refine_clip_now, MAX_HEALTH_POINTS};
 pub use solve::{solve_without_compiler, Solved, DEFAULT_MAX_SIGMA_3D_MM, MAX_TEMPORAL_FRAMES};
 pub use stage2d::{relabel_mirrored, Stack2d, PERSON_BOX_GROWTH};
 

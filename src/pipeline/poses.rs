@@ -150,7 +150,10 @@ impl Pipeline {
                 stages: solve_stages,
                 temporal_prior,
                 sigma_scale,
+                warnings: health_warnings,
+                ..
             } = solved;
+            warnings.extend(health_warnings);
             stages.extend(solve_stages);
             (frames, refined, temporal_prior, sigma_scale)
         };

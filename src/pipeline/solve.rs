@@ -8,9 +8,11 @@ use std::time::Instant;
 use super::clip::Clip;
 use super::error::PipelineError;
 use super::output::{frame_output, mle_frame_output, within_sigma};
+use super::rig::{clip_health, health_warnings};
 use super::{Pipeline, StageTimes};
 use crate::compiler::RefinedClip;
 use crate::density::{ResidualModel, DEFAULT_STUDENT_DOF, RLE_LAPLACE_SCALE};
+use crate::rigfit::CameraHealth;
 use crate::schema::{
     Density, FrameOutput, Method, NumberOrAuto, TemporalPriorOutput, TriangulateOptions,
 };
@@ -62,6 +64,10 @@ pub struct Solved {
     pub temporal_prior: Option<TemporalPriorOutput>,
     /// `sigma_scale: "auto"`: the per-joint factor on the image sigmas.
     pub sigma_scale: Option<Vec<f64>>,
+    /// Every camera's health from the clip's keypoints (`rigfit`).
+    pub health: Vec<CameraHealth>,
+    /// One line per camera judged `off` or `suspect`.
+    pub warnings: Vec<String>,
 }
 
 /// The solver's frames, and what the clip itself said when it was asked.
@@ -125,7 +131,7 @@ impl Pipeline {
         };
 
         let started = Instant::now();
-        let (clip, refined, frames) = tokio::task::spawn_blocking(move || {
+        let (clip, refined, frames, health, health_time) = tokio::task::spawn_blocking(move || {
             let compiler = refined.as_ref().map(|(c, r)| CompilerBranch {
                 keypoints: r,
                 model: &c.density,
@@ -145,7 +151,15 @@ impl Pipeline {
                 compiler.as_ref(),
                 covariance_scale,
             );
-            (clip, refined.map(|(_, r)| r), frames)
+            let health_started = Instant::now();
+            let health = clip_health(&clip);
+            (
+                clip,
+                refined.map(|(_, r)| r),
+                frames,
+                health,
+                health_started.elapsed(),
+            )
         })
         .await
         .map_err(|e| PipelineError::internal(format!("triangulation task failed: {e}")))?;
@@ -154,7 +168,11 @@ impl Pipeline {
             temporal_prior,
             sigma_scale,
         } = frames?;
-        stages.push(solver_stage(options.method), started.elapsed());
+        stages.push(
+            solver_stage(options.method),
+            started.elapsed().saturating_sub(health_time),
+        );
+        stages.push("rig_health", health_time);
         Ok((
             clip,
             Solved {
@@ -163,6 +181,8 @@ impl Pipeline {
                 stages,
                 temporal_prior,
                 sigma_scale,
+                warnings: health_warnings(&health),
+                health,
             },
         ))
     }

@@ -18,10 +18,12 @@ use crate::camera::Camera;
 use crate::triangulate::mle::ViewKeypoints;
 
 /// `off` when the camera-pose error moves its keypoints by at least this many
-/// sigma (RMS over its observations).
-pub const OFF_RATIO: f64 = 1.0;
+/// sigma (RMS over its observations). Real 2D detectors carry view-dependent
+/// biases of a fraction of their sigma (on h36m-dev about 0.6–1.0 sigma for a
+/// well-calibrated rig), which no camera pose should be blamed for.
+pub const OFF_RATIO: f64 = 2.0;
 /// `suspect` from this many sigma.
-pub const SUSPECT_RATIO: f64 = 0.5;
+pub const SUSPECT_RATIO: f64 = 1.0;
 /// χ² (6 degrees of freedom) a pose error must exceed to count at all: p = 10⁻⁶.
 pub const CHI2_SIGNIFICANT: f64 = 35.89;
 /// IRLS passes of the pose-error fit.
@@ -37,9 +39,9 @@ const MIN_NOISE_SCALE: f64 = 0.5;
 pub enum Verdict {
     /// Its keypoints agree with the other cameras within their sigma.
     Ok,
-    /// A systematic error of at least half a sigma.
+    /// A systematic error of at least one sigma.
     Suspect,
-    /// A systematic error of at least one sigma: recalibrate or refine.
+    /// A systematic error of at least two sigma: recalibrate or refine.
     Off,
     /// Too few keypoints seen by two other cameras to judge.
     Unknown,

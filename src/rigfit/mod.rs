@@ -9,11 +9,13 @@
 //! 2D errors (swaps, a wrong person) stop pulling. Thresholds come from the
 //! keypoints' own sigma, never from a fixed pixel count.
 
+// NaN-aware guards: `!(x < bound)` is true for NaN on purpose.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use nalgebra::{Matrix2, Matrix2x3, Matrix3, Vector2, Vector3};
 use thiserror::Error;
 
 use crate::camera::{Camera, CameraError};
-use crate::density::DEFAULT_STUDENT_DOF;
 use crate::triangulate::mle::ViewKeypoints;
 use crate::triangulate::{triangulate_dlt, DltParams, Observation};
 
@@ -31,6 +33,8 @@ pub const MIN_OBSERVATIONS: usize = 50;
 /// The keypoints of a take span a line (not a volume) when the second-largest
 /// spread of their 3D positions is below this fraction of the largest.
 pub const LINE_SPREAD_FRACTION: f64 = 0.05;
+/// Degrees of freedom of the Student-t density on sigma-normalized residuals.
+pub const STUDENT_DOF: f64 = 1.0;
 /// Gauss-Newton iterations of one 3D point (warm started, so few are needed).
 const POINT_ITERATIONS: usize = 6;
 /// Step below which a point's Gauss-Newton stops, relative to its distance to the cameras.
@@ -109,6 +113,31 @@ fn sighting(camera: usize, view: &ViewKeypoints, joint: usize) -> Option<Sightin
     })
 }
 
+/// `camera` turned by `degrees` about `axis_in_camera` (about its own centre) and
+/// its centre moved by `shift_in_world`: a bumped camera, for trials and tests.
+pub fn moved_camera(
+    camera: &Camera,
+    axis_in_camera: Vector3<f64>,
+    degrees: f64,
+    shift_in_world: Vector3<f64>,
+) -> Result<Camera, RigFitError> {
+    let turn = nalgebra::Rotation3::from_axis_angle(
+        &nalgebra::Unit::new_normalize(axis_in_camera),
+        degrees.to_radians(),
+    );
+    let rotation = turn.into_inner() * camera.rotation_camera_from_world();
+    let centre = camera.centre_in_world() + shift_in_world;
+    let mut spec = camera.to_spec();
+    spec.rotation = Some(std::array::from_fn(|i| {
+        std::array::from_fn(|j| rotation[(i, j)])
+    }));
+    spec.translation = (-(rotation * centre)).into();
+    Camera::from_spec(&spec).map_err(|source| RigFitError::Camera {
+        camera: camera.name().to_string(),
+        source,
+    })
+}
+
 /// Frames with at least one track.
 pub(crate) fn frames_with_tracks(tracks: &[Track]) -> usize {
     let mut frames: Vec<usize> = tracks.iter().map(|t| t.frame).collect();
@@ -118,12 +147,12 @@ pub(crate) fn frames_with_tracks(tracks: &[Track]) -> usize {
 
 /// `ρ(|z|²)` of the bivariate Student-t image density, up to a constant.
 pub(crate) fn robust_cost(squared_norm: f64) -> f64 {
-    0.5 * (DEFAULT_STUDENT_DOF + 2.0) * (squared_norm / DEFAULT_STUDENT_DOF).ln_1p()
+    0.5 * (STUDENT_DOF + 2.0) * (squared_norm / STUDENT_DOF).ln_1p()
 }
 
 /// The IRLS weight `2 ρ'(|z|²)` of the Student-t density.
 pub(crate) fn robust_weight(squared_norm: f64) -> f64 {
-    (DEFAULT_STUDENT_DOF + 2.0) / (DEFAULT_STUDENT_DOF + squared_norm)
+    (STUDENT_DOF + 2.0) / (STUDENT_DOF + squared_norm)
 }
 
 /// Raw pixel of a world point with `d pixel / d point_in_world` and
@@ -362,27 +391,13 @@ pub(crate) mod testing {
             .collect()
     }
 
-    /// `camera` rotated by `degrees` about `axis` (camera frame) and its centre moved
-    /// by `shift` (world, rig units).
     pub fn bumped(
         camera: &Camera,
         axis: Vector3<f64>,
         degrees: f64,
         shift: Vector3<f64>,
     ) -> Camera {
-        let rotation = nalgebra::Rotation3::from_axis_angle(
-            &nalgebra::Unit::new_normalize(axis),
-            degrees.to_radians(),
-        )
-        .into_inner()
-            * camera.rotation_camera_from_world();
-        let centre = camera.centre_in_world() + shift;
-        let mut spec = camera.to_spec();
-        spec.rotation = Some(std::array::from_fn(|i| {
-            std::array::from_fn(|j| rotation[(i, j)])
-        }));
-        spec.translation = (-(rotation * centre)).into();
-        Camera::from_spec(&spec).expect("valid camera")
+        moved_camera(camera, axis, degrees, shift).expect("valid camera")
     }
 }
 

@@ -13,32 +13,41 @@
 //! similarity that best aligns its camera centres with the original ones. A
 //! refinement that does not lower the robust cost changes nothing.
 
+// NaN-aware guards: `!(x < bound)` is true for NaN on purpose.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
 use nalgebra::storage::Owned;
-use nalgebra::{DMatrix, DVector, Dyn, Matrix2, Matrix3, Rotation3, Vector2, Vector3};
+use nalgebra::{
+    DMatrix, DVector, Dyn, Matrix2, Matrix3, Matrix6, Rotation3, Vector2, Vector3, Vector6,
+};
 use serde::Serialize;
 use utoipa::ToSchema;
 
 use super::health::{health_of_tracks, pose_jacobian, CameraHealth};
 use super::{
     frames_with_tracks, projection, robust_cost, robust_weight, solve_point, spans_a_line,
-    tracks_of, RigFitError, Track, MIN_FRAMES, MIN_OBSERVATIONS,
+    tracks_of, RigFitError, Sighting, Track, MIN_FRAMES, MIN_OBSERVATIONS,
 };
 use crate::camera::Camera;
 use crate::triangulate::mle::ViewKeypoints;
 
-/// IRLS passes (each one Levenberg-Marquardt run on fixed weights).
-const IRLS_PASSES: usize = 8;
+/// Most IRLS passes (each one Levenberg-Marquardt run on fixed weights).
+const IRLS_PASSES: usize = 20;
+/// Gauss-Newton iterations of the resection that starts a moving camera.
+const RESECTION_ITERATIONS: usize = 20;
+/// Resection step (radians and rig units) that ends it.
+const RESECTION_STEP_TOLERANCE: f64 = 1e-9;
 /// Relative robust-cost change that ends the passes.
 const COST_TOLERANCE: f64 = 1e-7;
 /// Pose parameters per moving camera: rotation (3) and translation (3).
 const POSE_PARAMETERS: usize = 6;
 /// Largest standard deviation of a moving camera's rotation (degrees) that the
 /// keypoints must allow, else the motion is degenerate for it.
-const MAX_ROTATION_SD_DEG: f64 = 0.2;
+const MAX_ROTATION_SD_DEG: f64 = 1.0;
 /// Largest standard deviation of its position, as a fraction of its distance to
 /// the keypoints.
-const MAX_POSITION_SD_FRACTION: f64 = 0.01;
+const MAX_POSITION_SD_FRACTION: f64 = 0.1;
 
 /// Which cameras the refinement may move.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -158,7 +167,15 @@ pub fn refine_rig(
             health_before.clone(),
         ));
     }
-    let (mut refined, mut points) = adjust(cameras, &tracks, points, &free, options.focal)?;
+    let anchors: Vec<bool> = (0..cameras.len()).map(|c| !free.contains(&c)).collect();
+    let mut start = cameras.to_vec();
+    if anchors.iter().filter(|a| **a).count() >= 2 {
+        for &camera in &free {
+            start[camera] = resected(&start, &tracks, camera, &anchors)?;
+        }
+    }
+    let points = robust_points(&start, &tracks, Some(&points));
+    let (mut refined, mut points) = adjust(&start, &tracks, points, &free, options.focal)?;
     if free.len() + 2 > cameras.len() {
         let similarity = Similarity::aligning(&refined, cameras);
         refined = refined
@@ -279,6 +296,9 @@ fn changes_of(original: &[Camera], refined: &[Camera], free: &[usize]) -> Vec<Ca
         .collect()
 }
 
+/// Every track's point (`None` where it could not be solved).
+type Points = Vec<Option<Vector3<f64>>>;
+
 /// IRLS over Levenberg-Marquardt runs: the refined cameras and points.
 fn adjust(
     cameras: &[Camera],
@@ -286,7 +306,7 @@ fn adjust(
     mut points: Vec<Option<Vector3<f64>>>,
     free: &[usize],
     focal: bool,
-) -> Result<(Vec<Camera>, Vec<Option<Vector3<f64>>>), RigFitError> {
+) -> Result<(Vec<Camera>, Points), RigFitError> {
     let mut current = cameras.to_vec();
     let mut previous_cost = cost_of(&current, tracks, &points).0;
     let mut checked = false;
@@ -437,29 +457,15 @@ impl<'a> Projected<'a> {
     }
 
     fn camera_at(&self, camera: usize) -> Result<Camera, RigFitError> {
-        let Some(slot) = self.slot[camera] else {
-            return Ok(self.base[camera].clone());
-        };
-        let p = self.params.rows(slot * self.per_camera, self.per_camera);
-        let rotation = Rotation3::new(Vector3::new(p[0], p[1], p[2])).into_inner();
-        let base = &self.base[camera];
-        let mut spec = base.to_spec();
-        let r = rotation * base.rotation_camera_from_world();
-        spec.rotation = Some(std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)])));
-        spec.translation = (rotation * base.translation_camera_from_world()
-            + Vector3::new(p[3], p[4], p[5]))
-        .into();
-        if self.per_camera > POSE_PARAMETERS {
-            let scale = p[POSE_PARAMETERS].exp();
-            for row in spec.intrinsics.iter_mut().take(2) {
-                row[0] *= scale;
-                row[1] *= scale;
-            }
+        match self.slot[camera] {
+            None => Ok(self.base[camera].clone()),
+            Some(slot) => perturbed(
+                &self.base[camera],
+                self.params
+                    .rows(slot * self.per_camera, self.per_camera)
+                    .as_slice(),
+            ),
         }
-        Camera::from_spec(&spec).map_err(|source| RigFitError::Camera {
-            camera: base.name().to_string(),
-            source,
-        })
     }
 
     /// Whitened sighting: `sqrt(w) / σ` per axis.
@@ -585,6 +591,77 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Projected<'_> {
         }
         Some(jacobian)
     }
+}
+
+/// `camera` with `point_in_camera ↦ exp([ω]×) point_in_camera + τ` for
+/// `parameters = [ω, τ]`, and its focal lengths × `exp(parameters[6])` when given.
+fn perturbed(camera: &Camera, parameters: &[f64]) -> Result<Camera, RigFitError> {
+    let p = parameters;
+    let rotation = Rotation3::new(Vector3::new(p[0], p[1], p[2])).into_inner();
+    let mut spec = camera.to_spec();
+    let r = rotation * camera.rotation_camera_from_world();
+    spec.rotation = Some(std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)])));
+    spec.translation =
+        (rotation * camera.translation_camera_from_world() + Vector3::new(p[3], p[4], p[5])).into();
+    if let Some(log_scale) = p.get(POSE_PARAMETERS) {
+        let scale = log_scale.exp();
+        for row in spec.intrinsics.iter_mut().take(2) {
+            row[0] *= scale;
+            row[1] *= scale;
+        }
+    }
+    Camera::from_spec(&spec).map_err(|source| RigFitError::Camera {
+        camera: camera.name().to_string(),
+        source,
+    })
+}
+
+/// The pose of `camera` that best explains its keypoints given the points the
+/// `anchors` triangulate (Student-t IRLS Gauss-Newton from its current pose): the
+/// start of the joint adjustment, so that a camera that is degrees off does not
+/// first drag the points along.
+fn resected(
+    cameras: &[Camera],
+    tracks: &[Track],
+    camera: usize,
+    anchors: &[bool],
+) -> Result<Camera, RigFitError> {
+    let fixed: Vec<(Vector3<f64>, Sighting)> = tracks
+        .iter()
+        .filter_map(|track| {
+            let sighting = *track.sightings.iter().find(|s| s.camera == camera)?;
+            let (point, _) = solve_point(cameras, track, |c| anchors[c], None, None)?;
+            Some((point, sighting))
+        })
+        .collect();
+    let mut current = cameras[camera].clone();
+    if fixed.len() < MIN_OBSERVATIONS {
+        return Ok(current);
+    }
+    for _ in 0..RESECTION_ITERATIONS {
+        let mut information = Matrix6::zeros();
+        let mut gradient = Vector6::zeros();
+        for (point, s) in &fixed {
+            let Some((pixel, _, d_camera)) = projection(&current, point) else {
+                continue;
+            };
+            let whitening = Matrix2::from_diagonal(&s.sigma.map(|v| 1.0 / v));
+            let z = whitening * (s.pixel - pixel);
+            let a = whitening * pose_jacobian(&d_camera, &current.point_in_camera(point));
+            let w = robust_weight(z.norm_squared());
+            information += w * a.transpose() * a;
+            gradient += w * a.transpose() * z;
+        }
+        let Some(factor) = information.cholesky() else {
+            break;
+        };
+        let step = factor.solve(&gradient);
+        current = perturbed(&current, step.as_slice())?;
+        if step.norm() < RESECTION_STEP_TOLERANCE {
+            break;
+        }
+    }
+    Ok(current)
 }
 
 /// `point ↦ scale · rotation · point + translation` of the world frame.

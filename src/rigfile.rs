@@ -1,0 +1,281 @@
+//! Offline rig refinement (`upose3d refine-rig`): the 2D inputs it reads besides a
+//! take's videos (a `upose3d run` result, a `/v1/triangulate` request body) turned
+//! into a clip, the refined calibration written in the format that was read, and the
+//! report (`RefineReport`, also the body of `POST /v1/rigs/{id}/refine`).
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use utoipa::ToSchema;
+
+use crate::calib::{self, CalibFormat};
+use crate::camera::CameraSpec;
+use crate::pipeline::{validate, Clip, PipelineError};
+use crate::rigfit::{CameraChange, CameraHealth, Refinement};
+use crate::schema::{FrameInput, TriangulateOptions, TriangulateRequest, ViewInput};
+
+#[derive(Debug, thiserror::Error)]
+pub enum RigFileError {
+    #[error("{path}: {message}")]
+    Input { path: String, message: String },
+    #[error(transparent)]
+    Pipeline(#[from] PipelineError),
+    #[error(transparent)]
+    Calibration(#[from] calib::CalibError),
+}
+
+fn input_error(path: &Path, message: impl Into<String>) -> RigFileError {
+    RigFileError::Input {
+        path: path.display().to_string(),
+        message: message.into(),
+    }
+}
+
+/// What a refinement reports: per camera the health before and after and the
+/// change, the costs, and the refined rig.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct RefineReport {
+    /// Whether the rig changed (false: `reason` says why).
+    pub applied: bool,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    /// Frames and keypoints the refinement read.
+    pub frames: usize,
+    pub observations: usize,
+    #[schema(value_type = Vec<Object>)]
+    pub health_before: Vec<CameraHealthJson>,
+    #[schema(value_type = Vec<Object>)]
+    pub health_after: Vec<CameraHealthJson>,
+    #[schema(value_type = Vec<Object>)]
+    pub changes: Vec<CameraChangeJson>,
+    /// Robust (Student-t) reprojection cost of every keypoint, before and after.
+    pub robust_cost_before: f64,
+    pub robust_cost_after: f64,
+    /// Mean reprojection error of every keypoint, px.
+    pub reprojection_px_before: f64,
+    pub reprojection_px_after: f64,
+    /// The refined rig (the original one when nothing changed).
+    pub cameras: Vec<CameraSpec>,
+    /// `?apply=true`: the version the refined rig was stored as.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub version: Option<u64>,
+}
+
+/// `CameraHealth` as serialized (kept as JSON so the report also deserializes).
+pub type CameraHealthJson = Value;
+/// `CameraChange` as serialized.
+pub type CameraChangeJson = Value;
+
+impl RefineReport {
+    pub fn from_refinement(refinement: &Refinement, original: &[CameraSpec]) -> Self {
+        let cameras = if refinement.applied {
+            refinement
+                .cameras
+                .iter()
+                .zip(original)
+                .map(|(camera, spec)| refined_spec(camera.to_spec(), spec))
+                .collect()
+        } else {
+            original.to_vec()
+        };
+        RefineReport {
+            applied: refinement.applied,
+            reason: refinement.reason.clone(),
+            frames: refinement.frames,
+            observations: refinement.observations,
+            health_before: to_json(&refinement.health_before),
+            health_after: to_json(&refinement.health_after),
+            changes: to_json(&refinement.changes),
+            robust_cost_before: refinement.robust_cost_before,
+            robust_cost_after: refinement.robust_cost_after,
+            reprojection_px_before: refinement.reprojection_px_before,
+            reprojection_px_after: refinement.reprojection_px_after,
+            cameras,
+            version: None,
+        }
+    }
+}
+
+/// The refined camera in the original's form: rotation as `rvec` when the original
+/// gave one.
+fn refined_spec(mut refined: CameraSpec, original: &CameraSpec) -> CameraSpec {
+    if original.rvec.is_some() {
+        if let Some(r) = refined.rotation {
+            let matrix = nalgebra::Matrix3::from_fn(|i, j| r[i][j]);
+            refined.rvec = Some(
+                nalgebra::Rotation3::from_matrix(&matrix)
+                    .scaled_axis()
+                    .into(),
+            );
+            refined.rotation = None;
+        }
+    }
+    refined
+}
+
+fn to_json<T: Serialize>(items: &[T]) -> Vec<Value> {
+    items
+        .iter()
+        .filter_map(|i| serde_json::to_value(i).ok())
+        .collect()
+}
+
+/// Health and change lines for a terminal.
+pub fn summary_lines(
+    health: &[CameraHealth],
+    changes: &[CameraChange],
+    units: &str,
+) -> Vec<String> {
+    health
+        .iter()
+        .zip(changes)
+        .map(|(h, c)| {
+            format!(
+                "  {:<12} {:<8} {:>6} keypoints  systematic {:>6.1} px = {:>5.2} sigma  offset ({:>6.1}, {:>6.1}) px  spread {:>5.1} px{}",
+                h.camera,
+                format!("{:?}", h.verdict).to_lowercase(),
+                h.observations,
+                h.systematic_px,
+                h.ratio,
+                h.mean_offset_px[0],
+                h.mean_offset_px[1],
+                h.spread_px,
+                if c.refined {
+                    format!("  → refined: {:.3}°, {:.4} {units}, focal {:+.2} %", c.rotation_deg, c.position, c.focal_percent)
+                } else {
+                    String::new()
+                }
+            )
+        })
+        .collect()
+}
+
+/// A clip from a JSON file of 2D: a `/v1/triangulate` request body (its cameras
+/// are replaced by `specs`) or a `upose3d run` result (`keypoints2d` with `sigma2d`).
+pub fn clip_from_json(path: &Path, specs: &[CameraSpec]) -> Result<Clip, RigFileError> {
+    let bytes = std::fs::read(path).map_err(|e| input_error(path, e.to_string()))?;
+    let value: Value =
+        serde_json::from_slice(&bytes).map_err(|e| input_error(path, format!("not JSON: {e}")))?;
+    let request = if value.get("keypoints2d").is_some() {
+        request_from_take(path, &value, specs)?
+    } else {
+        let mut request: TriangulateRequest = serde_json::from_value(value).map_err(|e| {
+            input_error(
+                path,
+                format!("neither a upose3d run result nor a /v1/triangulate request: {e}"),
+            )
+        })?;
+        request.cameras = None;
+        request.rig = None;
+        request
+    };
+    Ok(validate(specs.to_vec(), &request)?)
+}
+
+/// The `/v1/triangulate` request of a `upose3d run` result, its cameras matched by name.
+fn request_from_take(
+    path: &Path,
+    take: &Value,
+    specs: &[CameraSpec],
+) -> Result<TriangulateRequest, RigFileError> {
+    let field = |name: &str| {
+        take.get(name)
+            .ok_or_else(|| input_error(path, format!("no `{name}`")))
+    };
+    let joints: Vec<String> = serde_json::from_value(field("joints")?.clone())
+        .map_err(|e| input_error(path, format!("joints: {e}")))?;
+    let names: Vec<String> = serde_json::from_value(field("cameras")?.clone())
+        .map_err(|e| input_error(path, format!("cameras: {e}")))?;
+    type PerView<T> = Vec<Vec<Option<Vec<Option<T>>>>>;
+    let keypoints: PerView<[f64; 2]> = serde_json::from_value(field("keypoints2d")?.clone())
+        .map_err(|e| input_error(path, format!("keypoints2d: {e}")))?;
+    let sigma: PerView<[f64; 2]> = serde_json::from_value(field("sigma2d")?.clone()).map_err(|e| {
+        input_error(path, format!("sigma2d: {e} (results of upose3d run before rig refinement lack it: run again)"))
+    })?;
+    let order: Vec<usize> = specs
+        .iter()
+        .map(|spec| {
+            names.iter().position(|n| *n == spec.name).ok_or_else(|| {
+                input_error(
+                    path,
+                    format!(
+                        "the calibration's camera {} is not in the result ({names:?})",
+                        spec.name
+                    ),
+                )
+            })
+        })
+        .collect::<Result<_, _>>()?;
+    let frames = keypoints
+        .iter()
+        .zip(&sigma)
+        .map(|(frame_keypoints, frame_sigma)| FrameInput {
+            views: order
+                .iter()
+                .zip(specs)
+                .map(|(&view, spec)| {
+                    view_input(
+                        spec,
+                        frame_keypoints.get(view),
+                        frame_sigma.get(view),
+                        joints.len(),
+                    )
+                })
+                .collect(),
+        })
+        .collect();
+    Ok(TriangulateRequest {
+        cameras: None,
+        rig: None,
+        joints,
+        frames,
+        options: TriangulateOptions::default(),
+    })
+}
+
+/// One view of a run result: keypoints where both a pixel and a sigma are given.
+fn view_input(
+    spec: &CameraSpec,
+    keypoints: Option<&Option<Vec<Option<[f64; 2]>>>>,
+    sigma: Option<&Option<Vec<Option<[f64; 2]>>>>,
+    joints: usize,
+) -> ViewInput {
+    let (keypoints, sigma) = (
+        keypoints.and_then(Option::as_ref),
+        sigma.and_then(Option::as_ref),
+    );
+    let (keypoints, sigma) = (0..joints)
+        .map(|j| {
+            let kp = keypoints.and_then(|k| k.get(j).copied().flatten());
+            let s = sigma.and_then(|s| s.get(j).copied().flatten());
+            match (kp, s) {
+                (Some(kp), Some(s)) => (Some(kp), Some(s)),
+                _ => (None, None),
+            }
+        })
+        .unzip();
+    ViewInput {
+        camera: spec.name.clone(),
+        keypoints,
+        sigma: Some(sigma),
+        scores: None,
+    }
+}
+
+/// Writes the refined cameras to `out` in the format its extension names (`.toml`:
+/// anipose / Pose2Sim, `.json`: native).
+pub fn write_calibration(out: &Path, specs: &[CameraSpec]) -> Result<(), RigFileError> {
+    let format = match out.extension().and_then(|e| e.to_str()) {
+        Some("toml") => CalibFormat::Toml,
+        Some("json") => CalibFormat::Json,
+        _ => {
+            return Err(input_error(
+                out,
+                "write the refined calibration as .toml (anipose / Pose2Sim) or .json (native)",
+            ))
+        }
+    };
+    let text = calib::export(format, specs)?;
+    std::fs::write(out, text).map_err(|e| input_error(out, e.to_string()))
+}
