@@ -2,18 +2,24 @@
 //! `POST /v1/rigs/{id}/refine`, `upose3d refine-rig` and `upose3d run` share, and
 //! the health warnings every solve carries.
 
-use crate::rigfit::{self, CameraHealth, RefineOptions, Refinement, RigFitError, Verdict};
+use crate::rigfit::{
+    self, CameraHealth, RefineOptions, Refinement, RigFitError, Verdict, MIN_OBSERVATIONS,
+};
 
 use super::{Clip, PipelineError};
 
 /// Most (frame, joint) points a solve's health check reads; longer clips are
 /// read at an even stride (refinement reads every point).
-pub const MAX_HEALTH_POINTS: usize = 3000;
+pub const MAX_HEALTH_POINTS: usize = 1500;
 
 /// The health of every camera from the clip's keypoints (at most
 /// `MAX_HEALTH_POINTS` frames × joints, evenly spread).
 pub fn clip_health(clip: &Clip) -> Vec<CameraHealth> {
     let joints = clip.joints.len().max(1);
+    if clip.frames.len() * joints < MIN_OBSERVATIONS {
+        // No camera can reach the keypoints a verdict needs: every one is `unknown`.
+        return rigfit::camera_health(&clip.cameras, &[]);
+    }
     let stride = (clip.frames.len() * joints)
         .div_ceil(MAX_HEALTH_POINTS)
         .max(1);
