@@ -11,6 +11,7 @@ cd "$here"
 
 scripts/setup-ort.sh
 scripts/setup-python.sh
+scripts/setup-chromium.sh
 
 echo "== cargo fmt --check"
 cargo fmt --all -- --check

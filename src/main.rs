@@ -15,11 +15,12 @@ use upose3d::camera::cameras_from_specs;
 use upose3d::config::ServeConfig;
 use upose3d::estimator::MirrorCheck;
 use upose3d::eval::{plot, report, run_eval, BenchSet, EvalConfig, EvalMethod, EvalReport};
+use upose3d::export::TrcAxes;
 use upose3d::models::{ModelRegistry, RegistryOptions};
 use upose3d::pipeline::{Models, Pipeline};
 use upose3d::runtime::{init_ort, locate_ort_library};
 use upose3d::schema::{Method, TriangulateOptions};
-use upose3d::take::{self, FrameReader, FrameSource, TrcAxes};
+use upose3d::take::{self, FrameReader, FrameSource};
 use upose3d::telemetry::init_logging;
 
 #[derive(Parser)]
@@ -39,7 +40,7 @@ enum Command {
     #[command(args_override_self = true)]
     Serve(ServeConfig),
     /// Process a recorded take: one video or image folder per camera plus a
-    /// calibration file in; `<name>.json` and `<name>.trc` out.
+    /// calibration file in; `<name>.json`, `.trc`, `.c3d`, `.bvh` (fitted skeleton) and `.html` (viewer) out.
     Run(RunArgs),
     /// Benchmark: the held-out synthetic sets through the solve path of the server,
     /// per method and corruption type, the camera scaling, the aniposelib and load
@@ -191,8 +192,12 @@ struct RunArgs {
     /// Stop after this many frames.
     #[arg(long)]
     max_frames: Option<usize>,
+    /// Axes of the TRC and BVH files (the C3D keeps the world frame).
     #[arg(long, value_enum, default_value_t = TrcAxes::Opensim)]
     trc_axes: TrcAxes,
+    /// Files to write, comma-separated (json, trc, c3d, bvh, html).
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = upose3d::export::ALL_FORMATS)]
+    formats: Vec<upose3d::export::OutputFormat>,
     /// Path of libonnxruntime.so.1.31.1 (else UPOSE3D_ORT_LIB, ORT_DYLIB_PATH, third_party/onnxruntime).
     #[arg(long, env = "UPOSE3D_ORT_LIB")]
     ort_lib: Option<PathBuf>,
@@ -361,7 +366,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         method: args.method,
         ..Default::default()
     };
-    let output = take::solve_and_write(
+    let (output, written) = take::solve_and_write(
         &pipeline,
         &specs,
         &blazepose,
@@ -371,6 +376,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         &args.out,
         &name,
         args.trc_axes,
+        &args.formats,
         timing_s,
     )
     .await?;
@@ -398,11 +404,18 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
             health.camera, health.verdict, health.systematic_px, health.ratio, health.pose_error.rotation_deg
         );
     }
-    eprintln!(
-        "wrote {} and {}",
-        args.out.join(format!("{name}.json")).display(),
-        args.out.join(format!("{name}.trc")).display()
-    );
+    if let Some(fit) = &written.skeleton {
+        eprintln!(
+            "skeleton fit: fitted keypoints {:.1} {units} from the solved ones on average (p95 {:.1}, {} keypoints)",
+            fit.mean,
+            fit.p95,
+            fit.count,
+            units = output.units
+        );
+    }
+    for path in &written.files {
+        eprintln!("wrote {}", path.display());
+    }
     Ok(())
 }
 

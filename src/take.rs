@@ -4,7 +4,7 @@
 //! Pose2Sim). The 2D stage tracks each camera frame to frame; the 3D stage is
 //! the server's own (`Pipeline::solve_clip`), run once over the whole take.
 
-use std::io::{BufReader, Read, Write};
+use std::io::{BufReader, Read};
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdout, Command, Stdio};
 use std::sync::Arc;
@@ -16,9 +16,14 @@ use thiserror::Error;
 
 use crate::camera::{cameras_from_specs, Camera, CameraSpec};
 use crate::estimator::{BlazePose, Keypoint2d, MirrorCheck, Tracker, ViewPose};
+use crate::export::viewer::{viewer_page, ViewerData};
+use crate::export::{
+    write_bvh, write_c3d, write_trc, Keypoints2dByFrame, OutputFormat, Track, TrcAxes,
+};
 use crate::pipeline::{relabel_mirrored, rig_units, Clip, Pipeline, DEFAULT_KEYPOINT_SCORE};
 use crate::rigfit::CameraHealth;
 use crate::schema::{FrameOutput, Method, TriangulateOptions};
+use crate::skeleton::{fit_skeleton, FitReport};
 use crate::triangulate::mle::{Solver3d, ViewKeypoints, DEFAULT_SIGMA_PX};
 
 /// Image files an image-sequence folder may hold.
@@ -267,63 +272,6 @@ impl Drop for FrameReader {
     }
 }
 
-/// Axes of the TRC file.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum TrcAxes {
-    /// OpenSim's Y-up frame as Pose2Sim writes it: (X, Y, Z) = world (y, z, x).
-    Opensim,
-    /// The calibration's world frame unchanged.
-    World,
-}
-
-/// Writes a TRC marker file (tab-separated, `PathFileType 4`); missing points are empty.
-pub fn write_trc(
-    out: &mut impl Write,
-    file_name: &str,
-    joints: &[String],
-    frames: &[FrameOutput],
-    rate: f64,
-    units: &str,
-    axes: TrcAxes,
-) -> std::io::Result<()> {
-    writeln!(out, "PathFileType\t4\t(X/Y/Z)\t{file_name}")?;
-    writeln!(out, "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames")?;
-    let n = frames.len();
-    writeln!(
-        out,
-        "{rate}\t{rate}\t{n}\t{}\t{units}\t{rate}\t1\t{n}",
-        joints.len()
-    )?;
-    let names: Vec<String> = joints.iter().map(|j| format!("{j}\t\t")).collect();
-    writeln!(
-        out,
-        "Frame#\tTime\t{}",
-        names.join("\t").trim_end_matches('\t')
-    )?;
-    let axes_row: Vec<String> = (1..=joints.len())
-        .map(|i| format!("X{i}\tY{i}\tZ{i}"))
-        .collect();
-    writeln!(out, "\t\t{}", axes_row.join("\t"))?;
-    writeln!(out)?;
-    for (t, frame) in frames.iter().enumerate() {
-        write!(out, "{}\t{}", t + 1, t as f64 / rate)?;
-        for point in &frame.keypoints3d {
-            match point {
-                Some([x, y, z]) => {
-                    let [a, b, c] = match axes {
-                        TrcAxes::Opensim => [*y, *z, *x],
-                        TrcAxes::World => [*x, *y, *z],
-                    };
-                    write!(out, "\t{a}\t{b}\t{c}")?;
-                }
-                None => write!(out, "\t\t\t")?,
-            }
-        }
-        writeln!(out)?;
-    }
-    Ok(())
-}
-
 /// What `upose3d run` writes as JSON.
 #[derive(Serialize)]
 pub struct TakeOutput {
@@ -334,11 +282,11 @@ pub struct TakeOutput {
     pub frame_rate: f64,
     pub frames: Vec<FrameOutput>,
     /// Per frame and camera: the 2D keypoints (`null` where the view had no pose).
-    pub keypoints2d: Vec<Vec<Option<Vec<Option<[f64; 2]>>>>>,
+    pub keypoints2d: Keypoints2dByFrame,
     /// Per frame and camera: each keypoint's sigma, px, `null` where the solve did
     /// not use it (score under the threshold); with `keypoints2d` the input of
     /// `upose3d refine-rig`.
-    pub sigma2d: Vec<Vec<Option<Vec<Option<[f64; 2]>>>>>,
+    pub sigma2d: Keypoints2dByFrame,
     /// Every camera's health from the take's keypoints (`ok | suspect | off | unknown`).
     pub rig_health: Vec<CameraHealth>,
     pub timing_s: std::collections::BTreeMap<String, f64>,
@@ -444,7 +392,7 @@ pub fn take_clip(
     })
 }
 
-/// Solves the whole take and writes `<name>.json` and `<name>.trc` into `out_dir`.
+/// Solves the whole take and writes its files in `formats` into `out_dir`.
 #[allow(clippy::too_many_arguments)]
 pub async fn solve_and_write(
     pipeline: &Pipeline,
@@ -456,8 +404,9 @@ pub async fn solve_and_write(
     out_dir: &Path,
     name: &str,
     axes: TrcAxes,
+    formats: &[OutputFormat],
     mut timing_s: std::collections::BTreeMap<String, f64>,
-) -> Result<TakeOutput, TakeError> {
+) -> Result<(TakeOutput, Written), TakeError> {
     let started = Instant::now();
     let clip = take_clip(specs, &blazepose.joints, &frames_2d, Solver3d::Newton)?;
     let (clip, solved) = pipeline
@@ -506,78 +455,159 @@ pub async fn solve_and_write(
         frames: solved.frames,
         timing_s,
     };
+    let written = write_outputs(&output, specs, out_dir, name, axes, formats)?;
+    Ok((output, written))
+}
+
+/// What `write_outputs` wrote besides the files themselves.
+#[derive(Debug, Default)]
+pub struct Written {
+    pub files: Vec<PathBuf>,
+    /// The skeleton fit's report, when the BVH was asked for.
+    pub skeleton: Option<FitReport>,
+}
+
+/// The skeleton fit's JSON beside the BVH: lengths, markers, fitted keypoints.
+#[derive(Serialize)]
+struct SkeletonFile<'a> {
+    units: &'a str,
+    axes: &'static str,
+    frame_rate: f64,
+    joints: &'a [String],
+    bones: std::collections::BTreeMap<&'static str, f64>,
+    /// BVH joint → keypoint it sits on.
+    markers: std::collections::BTreeMap<&'static str, &'a str>,
+    /// Per frame and keypoint, world frame (`null` where the solve had none).
+    keypoints3d: &'a [Vec<Option<[f64; 3]>>],
+    distance_to_solved: &'a FitReport,
+}
+
+/// Writes the take's files in `formats` into `out_dir` as `<name>.<ext>`.
+pub fn write_outputs(
+    output: &TakeOutput,
+    specs: &[CameraSpec],
+    out_dir: &Path,
+    name: &str,
+    axes: TrcAxes,
+    formats: &[OutputFormat],
+) -> Result<Written, TakeError> {
     std::fs::create_dir_all(out_dir).map_err(|e| TakeError::Output {
         path: out_dir.to_path_buf(),
         message: e.to_string(),
     })?;
-    let json_path = out_dir.join(format!("{name}.json"));
-    let trc_path = out_dir.join(format!("{name}.trc"));
-    let write_failed = |path: &Path, e: &dyn std::fmt::Display| TakeError::Output {
+    let path = |ext: &str| out_dir.join(format!("{name}.{ext}"));
+    let failed = |path: &Path, e: &dyn std::fmt::Display| TakeError::Output {
         path: path.to_path_buf(),
         message: e.to_string(),
     };
-    let json = serde_json::to_vec(&output).map_err(|e| write_failed(&json_path, &e))?;
-    std::fs::write(&json_path, json).map_err(|e| write_failed(&json_path, &e))?;
-    let mut trc = Vec::new();
-    write_trc(
-        &mut trc,
-        &format!("{name}.trc"),
+    let save = |path: PathBuf, bytes: Vec<u8>, written: &mut Written| {
+        std::fs::write(&path, bytes).map_err(|e| failed(&path, &e))?;
+        written.files.push(path);
+        Ok::<(), TakeError>(())
+    };
+    let track = Track::new(
         &output.joints,
-        &output.frames,
-        frame_rate,
         &output.units,
-        axes,
+        output.frame_rate,
+        &output.frames,
     )
-    .map_err(|e| write_failed(&trc_path, &e))?;
-    std::fs::write(&trc_path, trc).map_err(|e| write_failed(&trc_path, &e))?;
-    Ok(output)
+    .with_cameras(&output.cameras);
+    let mut written = Written::default();
+    if formats.contains(&OutputFormat::Json) {
+        let json = serde_json::to_vec(output).map_err(|e| failed(&path("json"), &e))?;
+        save(path("json"), json, &mut written)?;
+    }
+    if formats.contains(&OutputFormat::Trc) {
+        let mut trc = Vec::new();
+        write_trc(
+            &mut trc,
+            &format!("{name}.trc"),
+            &output.joints,
+            &output.frames,
+            output.frame_rate,
+            &output.units,
+            axes,
+        )
+        .map_err(|e| failed(&path("trc"), &e))?;
+        save(path("trc"), trc, &mut written)?;
+    }
+    if formats.contains(&OutputFormat::C3d) {
+        let mut c3d = Vec::new();
+        write_c3d(&mut c3d, &track).map_err(|e| failed(&path("c3d"), &e))?;
+        save(path("c3d"), c3d, &mut written)?;
+    }
+    let fit = if formats.contains(&OutputFormat::Bvh) {
+        let fit = fit_skeleton(&track, axes).map_err(|e| failed(&path("bvh"), &e))?;
+        let mut bvh = Vec::new();
+        write_bvh(&mut bvh, &fit, output.frame_rate).map_err(|e| failed(&path("bvh"), &e))?;
+        save(path("bvh"), bvh, &mut written)?;
+        let file = SkeletonFile {
+            units: &output.units,
+            axes: match axes {
+                TrcAxes::Opensim => "opensim",
+                TrcAxes::World => "world",
+            },
+            frame_rate: output.frame_rate,
+            joints: &output.joints,
+            bones: fit.bone_lengths().into_iter().collect(),
+            markers: fit
+                .skeleton
+                .joints
+                .iter()
+                .zip(&fit.skeleton.marker_index)
+                .filter_map(|(j, k)| Some((j.name, output.joints[(*k)?].as_str())))
+                .collect(),
+            keypoints3d: &fit.keypoints3d,
+            distance_to_solved: &fit.report,
+        };
+        let json = serde_json::to_vec(&file).map_err(|e| failed(&path("skeleton.json"), &e))?;
+        save(path("skeleton.json"), json, &mut written)?;
+        let fitted_frames: Vec<FrameOutput> = fit
+            .keypoints3d
+            .iter()
+            .map(|points| FrameOutput {
+                keypoints3d: points.clone(),
+                covariance: vec![None; points.len()],
+                reprojection_error_px: vec![None; points.len()],
+                views_used: vec![Vec::new(); points.len()],
+                views_discounted: Vec::new(),
+            })
+            .collect();
+        let mut trc = Vec::new();
+        write_trc(
+            &mut trc,
+            &format!("{name}.fitted.trc"),
+            &output.joints,
+            &fitted_frames,
+            output.frame_rate,
+            &output.units,
+            axes,
+        )
+        .map_err(|e| failed(&path("fitted.trc"), &e))?;
+        save(path("fitted.trc"), trc, &mut written)?;
+        Some(fit)
+    } else {
+        None
+    };
+    if formats.contains(&OutputFormat::Html) {
+        let cameras = cameras_from_specs(specs).map_err(|e| failed(&path("html"), &e))?;
+        let mut data = ViewerData::single_person(
+            name,
+            &track,
+            &cameras,
+            fit.as_ref().map(|f| f.keypoints3d.as_slice()),
+        );
+        data.keypoints2d = Some(output.keypoints2d.clone());
+        let page = viewer_page(Some(&data)).map_err(|e| failed(&path("html"), &e))?;
+        save(path("html"), page.into_bytes(), &mut written)?;
+    }
+    written.skeleton = fit.map(|f| f.report);
+    Ok(written)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn frame(points: Vec<Option<[f64; 3]>>) -> FrameOutput {
-        let n = points.len();
-        FrameOutput {
-            keypoints3d: points,
-            covariance: vec![None; n],
-            reprojection_error_px: vec![None; n],
-            views_used: vec![Vec::new(); n],
-            views_discounted: Vec::new(),
-        }
-    }
-
-    #[test]
-    fn trc_files_have_the_opensim_header_and_empty_cells_for_missing_points() {
-        let joints = vec!["nose".to_string(), "left_hip".to_string()];
-        let frames = vec![
-            frame(vec![Some([1.0, 2.0, 3.0]), None]),
-            frame(vec![Some([4.0, 5.0, 6.0]), Some([7.0, 8.0, 9.0])]),
-        ];
-        let mut out = Vec::new();
-        write_trc(
-            &mut out,
-            "take.trc",
-            &joints,
-            &frames,
-            60.0,
-            "m",
-            TrcAxes::Opensim,
-        )
-        .expect("write");
-        let text = String::from_utf8(out).expect("utf8");
-        let lines: Vec<&str> = text.lines().collect();
-        assert_eq!(lines[0], "PathFileType\t4\t(X/Y/Z)\ttake.trc");
-        assert_eq!(lines[2], "60\t60\t2\t2\tm\t60\t1\t2");
-        assert_eq!(lines[3], "Frame#\tTime\tnose\t\t\tleft_hip");
-        assert_eq!(lines[4], "\t\tX1\tY1\tZ1\tX2\tY2\tZ2");
-        assert_eq!(lines[5], "");
-        // OpenSim axes: (X, Y, Z) = world (y, z, x).
-        assert_eq!(lines[6], "1\t0\t2\t3\t1\t\t\t");
-        assert_eq!(lines[7].split('\t').count(), 8);
-        assert!(lines[7].starts_with("2\t0.016666"));
-    }
 
     #[test]
     fn camera_names_match_files_with_or_without_separators() {
