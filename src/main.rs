@@ -405,12 +405,17 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         );
     }
     if let Some(fit) = &written.skeleton {
+        // Millimetres where the rig is in metres: the distances are small.
+        let (factor, units) = if output.units == "m" {
+            (1000.0, "mm")
+        } else {
+            (1.0, output.units.as_str())
+        };
         eprintln!(
-            "skeleton fit: fitted keypoints {:.1} {units} from the solved ones on average (p95 {:.1}, {} keypoints)",
-            fit.mean,
-            fit.p95,
+            "skeleton fit: fitted keypoints {:.1} {units} from the solved ones on average (p95 {:.1} {units}, {} keypoints)",
+            fit.mean * factor,
+            fit.p95 * factor,
             fit.count,
-            units = output.units
         );
     }
     for path in &written.files {

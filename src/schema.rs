@@ -197,6 +197,30 @@ pub struct TriangulateOptions {
     /// (from scores or the 5 px default). Default 1.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sigma_scale: Option<NumberOrAuto>,
+    /// A bone-length prior on the 3D (limbs, shoulder and hip widths): `"fit"`
+    /// (each bone's median length over the request's frames) or lengths by bone
+    /// name in rig units (`{"left_thigh": 412}`; bones not named get none). Each
+    /// bone pulls its ends together with sd 3 % of its length, weighed against
+    /// the joints' covariances. Off by default.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Object>)]
+    pub bone_lengths: Option<BoneLengths>,
+}
+
+/// `options.bone_lengths`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum BoneLengths {
+    /// `"fit"`.
+    Fit(FitWord),
+    Given(std::collections::BTreeMap<String, f64>),
+}
+
+/// The word `"fit"`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum FitWord {
+    #[serde(rename = "fit")]
+    Fit,
 }
 
 /// One view of one frame: 2D keypoints in raw (distorted) image pixels.
@@ -258,6 +282,72 @@ pub struct FrameOutput {
     /// as an outlier (residual beyond 4 scale units); empty lists are omitted.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub views_discounted: Vec<Vec<String>>,
+}
+
+/// Whether `POST /v1/viewer` fits the skeleton and draws it over the keypoints.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum ViewerSkeleton {
+    /// Fit where the joints allow it (the default).
+    #[default]
+    Auto,
+    /// Fit, and answer 422 when it cannot be fitted.
+    Fit,
+    /// No skeleton.
+    None,
+}
+
+fn unknown_units() -> String {
+    "unknown".into()
+}
+
+/// The parts of a result the viewer reads: a `/v1/triangulate` or `/v1/poses`
+/// response, or the JSON of `upose3d run` (which also says its frame rate).
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+pub struct ViewerResult {
+    pub joints: Vec<String>,
+    #[serde(default = "unknown_units")]
+    pub units: String,
+    pub frames: Vec<FrameOutput>,
+    #[serde(default)]
+    pub frame_rate: Option<f64>,
+}
+
+/// The body of `POST /v1/viewer`: a result (of `/v1/triangulate`, `/v1/poses`
+/// or `upose3d run`) and optionally its cameras, for the frusta and the views.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+pub struct ViewerRequest {
+    pub result: ViewerResult,
+    #[serde(default)]
+    pub cameras: Option<Vec<CameraSpec>>,
+    /// Id of a registered rig (or give `cameras`, or neither).
+    #[serde(default)]
+    pub rig: Option<String>,
+    /// Frames per second of the timeline (default: the result's, else 30).
+    #[serde(default)]
+    pub frame_rate: Option<f64>,
+    /// Title of the page.
+    #[serde(default)]
+    pub name: Option<String>,
+    #[serde(default)]
+    pub skeleton: ViewerSkeleton,
+}
+
+/// The symmetric matrix of a covariance upper triangle `[cxx, cxy, cxz, cyy, cyz, czz]`.
+pub fn covariance_from_upper(c: &[f64; 6]) -> nalgebra::Matrix3<f64> {
+    nalgebra::Matrix3::new(c[0], c[1], c[2], c[1], c[3], c[4], c[2], c[4], c[5])
+}
+
+/// The upper triangle `[cxx, cxy, cxz, cyy, cyz, czz]` of a covariance (the wire form).
+pub fn upper_from_covariance(c: &nalgebra::Matrix3<f64>) -> [f64; 6] {
+    [
+        c[(0, 0)],
+        c[(0, 1)],
+        c[(0, 2)],
+        c[(1, 1)],
+        c[(1, 2)],
+        c[(2, 2)],
+    ]
 }
 
 /// The response of `/v1/triangulate` and `/v1/poses`.
@@ -343,6 +433,10 @@ pub struct PosesOptions {
     /// As in `/v1/triangulate` (the 2D estimator's sigmas are calibrated: default 1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sigma_scale: Option<NumberOrAuto>,
+    /// As in `/v1/triangulate`: `"fit"` or lengths by bone name.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Object>)]
+    pub bone_lengths: Option<BoneLengths>,
 }
 
 impl PosesOptions {
@@ -360,6 +454,7 @@ impl PosesOptions {
             acceleration_sd_per_s2: self.acceleration_sd_per_s2,
             frame_rate: self.frame_rate,
             sigma_scale: self.sigma_scale,
+            bone_lengths: self.bone_lengths.clone(),
         }
     }
 }

@@ -20,7 +20,6 @@ use upose3d::take::{write_outputs, TakeOutput};
 mod common;
 use common::COCO_17;
 
-
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }

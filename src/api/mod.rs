@@ -12,6 +12,7 @@ pub mod poses;
 pub mod refine;
 pub mod rigs;
 pub mod triangulate;
+pub mod viewer;
 
 use std::sync::{Arc, OnceLock};
 use std::time::Duration;
@@ -127,6 +128,10 @@ fn work_routes(state: &Arc<AppState>) -> Router<Arc<AppState>> {
                 .delete(rigs::delete_rig),
         )
         .route("/v1/rigs/{id}/refine", post(refine::refine_rig))
+        .route(
+            "/v1/viewer",
+            get(viewer::empty_viewer).post(viewer::posted_viewer),
+        )
         .route_layer(axum::middleware::from_fn_with_state(
             Arc::clone(state),
             middleware::limit_time,

@@ -86,9 +86,12 @@ pub const FIXED_ACCELERATION_SD_MM: f64 = 3.0;
 fn window_of(pipeline: &Pipeline, methods: &[EvalMethod]) -> Result<usize, EvalError> {
     match pipeline.compiler().flatten() {
         Some(compiler) => Ok(compiler.window.max(1)),
-        None if methods
-            .iter()
-            .any(|m| matches!(m, EvalMethod::Upose3d | EvalMethod::Upose3dTemporal)) =>
+        None if methods.iter().any(|m| {
+            matches!(
+                m,
+                EvalMethod::Upose3d | EvalMethod::Upose3dTemporal | EvalMethod::Upose3dBones
+            )
+        }) =>
         {
             Err(EvalError::NoCompiler)
         }

@@ -9,7 +9,7 @@ use serde::Serialize;
 use super::set::BenchSet;
 use super::EvalError;
 use crate::pipeline::{validate, Clip, Pipeline};
-use crate::schema::{Method, NumberOrAuto};
+use crate::schema::{BoneLengths, FitWord, Method, NumberOrAuto};
 use crate::triangulate::{self, ExclusionParams, TriangulationParams};
 
 /// A method of the benchmark: the four `/v1/triangulate` methods and Pose2Sim's
@@ -29,10 +29,19 @@ pub enum EvalMethod {
     /// `upose3d` over the whole stored clip with the acceleration prior.
     #[serde(rename = "upose3d+temporal")]
     Upose3dTemporal,
+    /// `mle` over the whole stored clip with `bone_lengths: "fit"`.
+    #[serde(rename = "mle+bones")]
+    MleBones,
+    /// `upose3d` over the whole stored clip with `bone_lengths: "fit"`.
+    #[serde(rename = "upose3d+bones")]
+    Upose3dBones,
+    /// `mle+temporal` with `bone_lengths: "fit"`.
+    #[serde(rename = "mle+temporal+bones")]
+    MleTemporalBones,
 }
 
 impl EvalMethod {
-    pub const ALL: [EvalMethod; 7] = [
+    pub const ALL: [EvalMethod; 10] = [
         EvalMethod::Dlt,
         EvalMethod::Ransac,
         EvalMethod::Exclusion,
@@ -40,6 +49,9 @@ impl EvalMethod {
         EvalMethod::Upose3d,
         EvalMethod::MleTemporal,
         EvalMethod::Upose3dTemporal,
+        EvalMethod::MleBones,
+        EvalMethod::Upose3dBones,
+        EvalMethod::MleTemporalBones,
     ];
 
     pub fn name(self) -> &'static str {
@@ -51,12 +63,26 @@ impl EvalMethod {
             EvalMethod::Upose3d => "upose3d",
             EvalMethod::MleTemporal => "mle+temporal",
             EvalMethod::Upose3dTemporal => "upose3d+temporal",
+            EvalMethod::MleBones => "mle+bones",
+            EvalMethod::Upose3dBones => "upose3d+bones",
+            EvalMethod::MleTemporalBones => "mle+temporal+bones",
         }
     }
 
     /// Whether the method solves the whole stored clip with the acceleration prior.
     pub fn temporal(self) -> bool {
-        matches!(self, EvalMethod::MleTemporal | EvalMethod::Upose3dTemporal)
+        matches!(
+            self,
+            EvalMethod::MleTemporal | EvalMethod::Upose3dTemporal | EvalMethod::MleTemporalBones
+        )
+    }
+
+    /// Whether the method adds the bone-length prior fitted over the whole stored clip.
+    pub fn bones(self) -> bool {
+        matches!(
+            self,
+            EvalMethod::MleBones | EvalMethod::Upose3dBones | EvalMethod::MleTemporalBones
+        )
     }
 
     /// Parses a method name.
@@ -69,8 +95,13 @@ impl EvalMethod {
         match self {
             EvalMethod::Dlt => Some(Method::Dlt),
             EvalMethod::Ransac => Some(Method::Ransac),
-            EvalMethod::Mle | EvalMethod::MleTemporal => Some(Method::Mle),
-            EvalMethod::Upose3d | EvalMethod::Upose3dTemporal => Some(Method::Upose3d),
+            EvalMethod::Mle
+            | EvalMethod::MleTemporal
+            | EvalMethod::MleBones
+            | EvalMethod::MleTemporalBones => Some(Method::Mle),
+            EvalMethod::Upose3d | EvalMethod::Upose3dTemporal | EvalMethod::Upose3dBones => {
+                Some(Method::Upose3d)
+            }
             EvalMethod::Exclusion => None,
         }
     }
@@ -98,7 +129,7 @@ pub async fn predict(
     window: usize,
     acceleration_sd: NumberOrAuto,
 ) -> Result<Predictions, EvalError> {
-    let window = if method.temporal() {
+    let window = if method.temporal() || method.bones() {
         set.clip_frames()
     } else {
         window
@@ -115,6 +146,9 @@ pub async fn predict(
         let mut request = set.request(sample, frames.clone(), method.served().unwrap_or_default());
         if method.temporal() {
             request.options.acceleration_sd = Some(acceleration_sd);
+        }
+        if method.bones() {
+            request.options.bone_lengths = Some(BoneLengths::Fit(FitWord::Fit));
         }
         let failed = |message: String| EvalError::Sample {
             method: method.name(),

@@ -9,9 +9,9 @@ pub mod c3d;
 pub mod trc;
 pub mod viewer;
 
-use nalgebra::{Matrix3, SymmetricEigen};
+use nalgebra::SymmetricEigen;
 
-use crate::schema::FrameOutput;
+use crate::schema::{covariance_from_upper, FrameOutput};
 
 pub use bvh::write_bvh;
 pub use c3d::{write_c3d, C3dError};
@@ -78,15 +78,10 @@ impl<'a> Track<'a> {
     }
 }
 
-/// The symmetric matrix of an upper triangle `[cxx, cxy, cxz, cyy, cyz, czz]`.
-pub fn covariance_matrix(c: &[f64; 6]) -> Matrix3<f64> {
-    Matrix3::new(c[0], c[1], c[2], c[1], c[3], c[4], c[2], c[4], c[5])
-}
-
 /// The largest standard deviation of a covariance (its largest axis), 0 for
 /// one that is not positive.
 pub fn largest_sd(c: &[f64; 6]) -> f64 {
-    let eigen = SymmetricEigen::new(covariance_matrix(c));
+    let eigen = SymmetricEigen::new(covariance_from_upper(c));
     eigen.eigenvalues.max().max(0.0).sqrt()
 }
 

@@ -12,6 +12,8 @@ use crate::camera::Camera;
 /// The page; `UPOSE3D_DATA` marks where the result goes.
 const TEMPLATE: &str = include_str!("viewer.html");
 const DATA_MARK: &str = "/*UPOSE3D_DATA*/null";
+/// Where the bone names go (the page's own reading of a result file).
+const BONES_MARK: &str = "/*UPOSE3D_BONES*/[]";
 
 /// Bones drawn between keypoints of these names, where the result has both.
 const BONE_NAMES: [(&str, &str); 28] = [
@@ -167,7 +169,11 @@ pub fn viewer_page(data: Option<&ViewerData>) -> Result<String, serde_json::Erro
         Some(d) => serde_json::to_string(d)?.replace("</", "<\\/"),
         None => "null".to_string(),
     };
-    Ok(TEMPLATE.replacen(DATA_MARK, &json, 1))
+    let bones = serde_json::to_string(&BONE_NAMES)?;
+    // The bones first: the result's own text may hold anything.
+    Ok(TEMPLATE
+        .replacen(BONES_MARK, &bones, 1)
+        .replacen(DATA_MARK, &json, 1))
 }
 
 #[cfg(test)]

@@ -12,6 +12,7 @@
 //! these types, call in, and map [`PipelineError`] and [`StageTimes`] to their
 //! own outputs (status codes, metrics, files).
 
+mod bones;
 mod clip;
 mod error;
 mod images;
@@ -20,6 +21,7 @@ mod poses;
 mod rig;
 mod solve;
 mod stage2d;
+mod viewer;
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, OnceLock};
@@ -39,6 +41,7 @@ pub use poses::DEFAULT_KEYPOINT_SCORE;
 pub use rig::{clip_health, health_warnings, refine_clip, refine_clip_now, MAX_HEALTH_POINTS};
 pub use solve::{solve_without_compiler, Solved, DEFAULT_MAX_SIGMA_3D_MM, MAX_TEMPORAL_FRAMES};
 pub use stage2d::{relabel_mirrored, Stack2d, PERSON_BOX_GROWTH};
+pub use viewer::result_page;
 
 use crate::compiler::{Compiler, CompilerError};
 use crate::estimator::{BlazePose, EstimatorError, RleEstimator};

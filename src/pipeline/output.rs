@@ -57,18 +57,6 @@ pub fn within_sigma(estimate: &MleEstimate, limit: f64) -> bool {
         .is_some_and(|c| c.symmetric_eigen().eigenvalues.max().sqrt() <= limit)
 }
 
-/// Upper triangle `[cxx, cxy, cxz, cyy, cyz, czz]`.
-fn upper_triangle(c: &nalgebra::Matrix3<f64>) -> [f64; 6] {
-    [
-        c[(0, 0)],
-        c[(0, 1)],
-        c[(0, 2)],
-        c[(1, 1)],
-        c[(1, 2)],
-        c[(2, 2)],
-    ]
-}
-
 /// One frame of MLE estimates, with covariance and the discounted views.
 pub fn mle_frame_output(cameras: &[Camera], frame: &[Option<MleEstimate>]) -> FrameOutput {
     let estimates: Vec<Option<JointEstimate>> = frame
@@ -80,7 +68,7 @@ pub fn mle_frame_output(cameras: &[Camera], frame: &[Option<MleEstimate>]) -> Fr
         .map(|e| {
             e.as_ref()
                 .and_then(|e| e.covariance.as_ref())
-                .map(upper_triangle)
+                .map(|c| crate::schema::upper_from_covariance(&c))
         })
         .collect();
     let mut output = frame_output(cameras, &estimates, &covariance);

@@ -5,6 +5,7 @@
 use std::sync::Arc;
 use std::time::Instant;
 
+use super::bones::{apply_bone_prior, bone_setting_for, BoneSetting};
 use super::clip::Clip;
 use super::error::PipelineError;
 use super::output::{frame_output, mle_frame_output, within_sigma};
@@ -150,7 +151,13 @@ impl Pipeline {
                 &settings,
                 compiler.as_ref(),
                 covariance_scale,
-            );
+            )
+            .map(|mut out| {
+                if let Some(bones) = &settings.bones {
+                    apply_bone_prior(&clip, bones, &mut out.frames);
+                }
+                out
+            });
             let health_started = Instant::now();
             let health = clip_health(&clip);
             (
@@ -207,6 +214,7 @@ pub fn solve_without_compiler(
 
 /// What a request asks of the solver besides its method.
 struct SolveSettings {
+    bones: Option<BoneSetting>,
     min_views: usize,
     temporal: Option<TemporalParams>,
     sigma_scale: SigmaScale,
@@ -222,6 +230,7 @@ enum SigmaScale {
 
 fn settings_for(options: &TriangulateOptions, clip: &Clip) -> Result<SolveSettings, PipelineError> {
     Ok(SolveSettings {
+        bones: bone_setting_for(options, &clip.joints)?,
         min_views: options.min_views.unwrap_or(triangulate::MIN_VIEWS),
         temporal: temporal_for(options, &clip.units, clip.frames.len())?,
         sigma_scale: sigma_scale_for(options)?,

@@ -15,7 +15,8 @@ use nalgebra::{Cholesky, DMatrix, DVector, Matrix3, Rotation3, SMatrix, SVector,
 use super::{
     forward_kinematics, hinge_rotation, Bone, Dof, Pose, Site, Skeleton, SkeletonError, BONES,
 };
-use crate::export::{covariance_matrix, largest_sd, Track, TrcAxes};
+use crate::export::{largest_sd, Track, TrcAxes};
+use crate::schema::covariance_from_upper;
 
 /// Rounds of lengths ↔ poses.
 const ALTERNATIONS: usize = 3;
@@ -138,7 +139,7 @@ fn observations(track: &Track, axes: TrcAxes) -> Vec<FrameObservations> {
                         .get(k)
                         .copied()
                         .flatten()
-                        .and_then(|c| whitening(&(m * covariance_matrix(&c) * m.transpose())))
+                        .and_then(|c| whitening(&(m * covariance_from_upper(&c) * m.transpose())))
                         .unwrap_or(fallback);
                     Some(Observation {
                         position: m * Vector3::from(p),

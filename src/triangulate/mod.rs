@@ -13,6 +13,7 @@
 //! detector score, see [`weight_from_sigma`] and [`weight_from_score`]): the DLT scales
 //! each view's equations so that its residual is in pixels times the weight.
 
+pub mod bones;
 mod dlt;
 mod exclusion;
 pub mod mle;

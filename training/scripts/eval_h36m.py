@@ -207,7 +207,11 @@ def build_request(cams: list[H36mCam], kp_undist: np.ndarray, options: dict, sig
 def method_runs(methods: list[str], accel: list[float | str]) -> list[tuple[str, dict]]:
     runs = []
     for m in methods:
-        if m.endswith("+accel"):
+        if m.endswith("+bones"):
+            # X+bones: X (which may itself be Y+accel) with options.bone_lengths = "fit".
+            for name, options in method_runs([m.removesuffix("+bones")], accel):
+                runs.append((f"{name}+bones", {**options, "bone_lengths": "fit"}))
+        elif m.endswith("+accel"):
             base = m.removesuffix("+accel")
             for sd in accel:
                 name = f"{base}_accel{sd}" if isinstance(sd, str) else f"{base}_accel{sd:g}"
@@ -356,7 +360,7 @@ def main() -> int:
                     help="options.sigma_scale for mle and upose3d: auto or a number (default: the server's)")
     ap.add_argument("--compiler-stride", type=int, default=None, help="the server's --compiler-stride")
     ap.add_argument("--methods", default="dlt,ransac,mle,upose3d,mle+accel,upose3d+accel",
-                    help="comma-separated; X+accel runs X once per --acceleration-sd")
+                    help="comma-separated; X+accel runs X once per --acceleration-sd; X+bones adds options.bone_lengths \"fit\"")
     ap.add_argument("--acceleration-sd", default="auto",
                     help="comma-separated: auto (the prior from each clip) or mm per frame^2 (10 fps)")
     ap.add_argument("--every", type=int, default=1, help="keep every N-th window (counted over all sequences)")
