@@ -68,7 +68,7 @@ pub fn mle_frame_output(cameras: &[Camera], frame: &[Option<MleEstimate>]) -> Fr
         .map(|e| {
             e.as_ref()
                 .and_then(|e| e.covariance.as_ref())
-                .map(|c| crate::schema::upper_from_covariance(&c))
+                .map(crate::schema::upper_from_covariance)
         })
         .collect();
     let mut output = frame_output(cameras, &estimates, &covariance);
