@@ -331,6 +331,10 @@ pub struct ViewerRequest {
     pub name: Option<String>,
     #[serde(default)]
     pub skeleton: ViewerSkeleton,
+    /// Per camera name, per frame, the frame as a `data:image/jpeg;base64,…` or
+    /// `data:image/png;base64,…` URL (or null), drawn under that camera's 2D view.
+    #[serde(default)]
+    pub images: Option<BTreeMap<String, Vec<Option<String>>>>,
 }
 
 /// The symmetric matrix of a covariance upper triangle `[cxx, cxy, cxz, cyy, cyz, czz]`.

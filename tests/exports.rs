@@ -384,3 +384,79 @@ fn the_viewer_loads_ten_thousand_frames() {
             .unwrap_or(0)
     );
 }
+
+#[test]
+fn the_viewer_draws_a_posted_frame_under_the_camera_view() {
+    use base64::Engine;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let output = take(4, |_, _| false);
+    let mut png = Vec::new();
+    image::RgbImage::from_pixel(128, 72, image::Rgb([200, 30, 30]))
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .expect("png");
+    let url = format!(
+        "data:image/png;base64,{}",
+        base64::engine::general_purpose::STANDARD.encode(&png)
+    );
+    let result = upose3d::schema::ViewerResult {
+        joints: output.joints.clone(),
+        units: output.units.clone(),
+        frames: output.frames.clone(),
+        frame_rate: Some(30.0),
+    };
+    let images = BTreeMap::from([("cam02".to_string(), vec![None, Some(url)])]);
+    let page = upose3d::pipeline::result_page(
+        "posted",
+        &result,
+        &rig(),
+        30.0,
+        upose3d::schema::ViewerSkeleton::None,
+        Some(&images),
+    )
+    .expect("page");
+    let path = dir.path().join("posted.html");
+    std::fs::write(&path, page).expect("write");
+    let page = format!("file://{}?frame=1&camera=cam02", path.display());
+    let (status, _) = page_status(&page);
+    assert_eq!(status["image"], true, "{status}");
+    let image = screenshot(&page, dir.path(), "posted.png");
+    assert!(
+        pixels_near(&image, [200, 30, 30], 12) > 50_000,
+        "the frame fills the camera's box"
+    );
+
+    // Frame 0 has no image: the box stays black.
+    let page = format!("file://{}?frame=0&camera=cam02", path.display());
+    let image = screenshot(&page, dir.path(), "posted0.png");
+    assert_eq!(pixels_near(&image, [200, 30, 30], 12), 0);
+
+    let bad = BTreeMap::from([("cam09".to_string(), vec![None])]);
+    let err = upose3d::pipeline::result_page(
+        "x",
+        &result,
+        &rig(),
+        30.0,
+        upose3d::schema::ViewerSkeleton::None,
+        Some(&bad),
+    );
+    assert!(
+        matches!(err, Err(upose3d::pipeline::PipelineError::Invalid { ref field, .. }) if field == "images.cam09"),
+        "{err:?}"
+    );
+    let bad = BTreeMap::from([(
+        "cam02".to_string(),
+        vec![Some("https://example.invalid/x.jpg".to_string())],
+    )]);
+    let err = upose3d::pipeline::result_page(
+        "x",
+        &result,
+        &rig(),
+        30.0,
+        upose3d::schema::ViewerSkeleton::None,
+        Some(&bad),
+    );
+    assert!(
+        matches!(err, Err(upose3d::pipeline::PipelineError::Invalid { ref field, .. }) if field == "images.cam02[0]"),
+        "{err:?}"
+    );
+}

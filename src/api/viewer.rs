@@ -47,7 +47,14 @@ pub async fn posted_viewer(
             .frame_rate
             .or(request.result.frame_rate)
             .unwrap_or(DEFAULT_FRAME_RATE);
-        result_page(name, &request.result, &cameras, rate, request.skeleton)
+        result_page(
+            name,
+            &request.result,
+            &cameras,
+            rate,
+            request.skeleton,
+            request.images.as_ref(),
+        )
     })
     .await
     .map_err(|e| ApiError::from(crate::pipeline::PipelineError::internal(e.to_string())))??;

@@ -108,6 +108,9 @@ pub struct ViewerData {
     /// Per frame and camera, the 2D keypoints, raw pixels.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub keypoints2d: Option<Keypoints2dByFrame>,
+    /// Per camera name, per frame: a `data:` image URL of the frame, or null.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub images: Option<std::collections::BTreeMap<String, Vec<Option<String>>>>,
 }
 
 /// The bones among these joints.
@@ -158,6 +161,7 @@ impl ViewerData {
             }],
             cameras: cameras.iter().map(ViewerCamera::from_camera).collect(),
             keypoints2d: None,
+            images: None,
         }
     }
 }

@@ -41,7 +41,7 @@ pub use poses::DEFAULT_KEYPOINT_SCORE;
 pub use rig::{clip_health, health_warnings, refine_clip, refine_clip_now, MAX_HEALTH_POINTS};
 pub use solve::{solve_without_compiler, Solved, DEFAULT_MAX_SIGMA_3D_MM, MAX_TEMPORAL_FRAMES};
 pub use stage2d::{relabel_mirrored, Stack2d, PERSON_BOX_GROWTH};
-pub use viewer::result_page;
+pub use viewer::{result_page, Images};
 
 use crate::compiler::{Compiler, CompilerError};
 use crate::estimator::{BlazePose, EstimatorError, RleEstimator};

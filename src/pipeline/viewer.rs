@@ -9,6 +9,44 @@ use crate::skeleton::fit_skeleton;
 
 use super::PipelineError;
 
+/// Per camera name, per frame, a `data:` image URL.
+pub type Images = std::collections::BTreeMap<String, Vec<Option<String>>>;
+
+/// The image URLs the page may draw (its policy loads `data:` images only).
+const IMAGE_PREFIXES: [&str; 2] = ["data:image/jpeg;base64,", "data:image/png;base64,"];
+
+/// Every image names a camera of the request, fits the frames and is a `data:` JPEG or PNG.
+fn check_images(
+    images: &Images,
+    cameras: &[crate::camera::Camera],
+    frames: usize,
+) -> Result<(), PipelineError> {
+    for (name, list) in images {
+        if !cameras.iter().any(|c| c.name() == name) {
+            return Err(PipelineError::invalid(
+                format!("images.{name}"),
+                "not a camera of the request",
+            ));
+        }
+        if list.len() > frames {
+            return Err(PipelineError::invalid(
+                format!("images.{name}"),
+                format!("{} images for {frames} frames", list.len()),
+            ));
+        }
+        if let Some(t) = list.iter().position(|i| {
+            i.as_ref()
+                .is_some_and(|u| !IMAGE_PREFIXES.iter().any(|p| u.starts_with(p)))
+        }) {
+            return Err(PipelineError::invalid(
+                format!("images.{name}[{t}]"),
+                "must be a data:image/jpeg;base64 or data:image/png;base64 URL",
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// The page showing `result` with its cameras (none: no frusta, no camera views).
 pub fn result_page(
     name: &str,
@@ -16,6 +54,7 @@ pub fn result_page(
     cameras: &[CameraSpec],
     frame_rate: f64,
     skeleton: ViewerSkeleton,
+    images: Option<&Images>,
 ) -> Result<String, PipelineError> {
     if !(frame_rate.is_finite() && frame_rate > 0.0) {
         return Err(PipelineError::invalid(
@@ -48,11 +87,15 @@ pub fn result_page(
                 .map_err(|e| PipelineError::invalid("skeleton", e.to_string()))?,
         ),
     };
-    let data = ViewerData::single_person(
+    if let Some(images) = images {
+        check_images(images, &cameras, result.frames.len())?;
+    }
+    let mut data = ViewerData::single_person(
         name,
         &track,
         &cameras,
         fit.as_ref().map(|f| f.keypoints3d.as_slice()),
     );
+    data.images = images.cloned();
     viewer_page(Some(&data)).map_err(|e| PipelineError::internal(e.to_string()))
 }
