@@ -378,7 +378,7 @@ fn the_viewer_loads_ten_thousand_frames() {
     assert_eq!(status["joints"], 17);
     // A figure, not a gate (speed goals are measured by benchmarks).
     eprintln!(
-        "10,000 frames: page load {load_ms:?} ms (virtual time), {} bytes",
+        "10,000 frames: page load {load_ms:?} ms after navigation start (the page's performance.now()), {} bytes",
         std::fs::metadata(dir.path().join("take.html"))
             .map(|m| m.len())
             .unwrap_or(0)
