@@ -421,6 +421,9 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     for path in &written.files {
         eprintln!("wrote {}", path.display());
     }
+    for reason in &written.skipped {
+        eprintln!("warning: not written: {reason}");
+    }
     Ok(())
 }
 

@@ -465,6 +465,8 @@ pub struct Written {
     pub files: Vec<PathBuf>,
     /// The skeleton fit's report, when the BVH was asked for.
     pub skeleton: Option<FitReport>,
+    /// Files asked for but not written, and why (the others are written).
+    pub skipped: Vec<String>,
 }
 
 /// The skeleton fit's JSON beside the BVH: lengths, markers, fitted keypoints.
@@ -536,8 +538,19 @@ pub fn write_outputs(
         write_c3d(&mut c3d, &track).map_err(|e| failed(&path("c3d"), &e))?;
         save(path("c3d"), c3d, &mut written)?;
     }
-    let fit = if formats.contains(&OutputFormat::Bvh) {
-        let fit = fit_skeleton(&track, axes).map_err(|e| failed(&path("bvh"), &e))?;
+    // A take the skeleton cannot be fitted to (a limb never seen) still gets
+    // every other file: the BVH is skipped with the reason.
+    let fit = match formats
+        .contains(&OutputFormat::Bvh)
+        .then(|| fit_skeleton(&track, axes))
+    {
+        Some(Err(e)) => {
+            written.skipped.push(format!("{name}.bvh: {e}"));
+            None
+        }
+        other => other.and_then(Result::ok),
+    };
+    let fit = if let Some(fit) = fit {
         let mut bvh = Vec::new();
         write_bvh(&mut bvh, &fit, output.frame_rate).map_err(|e| failed(&path("bvh"), &e))?;
         save(path("bvh"), bvh, &mut written)?;

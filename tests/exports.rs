@@ -460,3 +460,29 @@ fn the_viewer_draws_a_posted_frame_under_the_camera_view() {
         "{err:?}"
     );
 }
+
+#[test]
+fn a_take_the_skeleton_cannot_fit_gets_every_other_file_and_the_reason() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    // The ears are never seen: no neck length, so no skeleton.
+    let output = take(5, |_, k| k == 3 || k == 4);
+    let written = write_outputs(
+        &output,
+        &rig(),
+        dir.path(),
+        "take",
+        TrcAxes::Opensim,
+        &ALL_FORMATS,
+    )
+    .expect("write");
+    assert_eq!(written.skipped.len(), 1, "{:?}", written.skipped);
+    assert!(
+        written.skipped[0].contains("take.bvh") && written.skipped[0].contains("neck"),
+        "{:?}",
+        written.skipped
+    );
+    for ext in ["json", "trc", "c3d", "html"] {
+        assert!(dir.path().join(format!("take.{ext}")).exists(), "{ext}");
+    }
+    assert!(!dir.path().join("take.bvh").exists());
+}
