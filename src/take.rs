@@ -20,7 +20,9 @@ use crate::export::viewer::{viewer_page, ViewerData};
 use crate::export::{
     write_bvh, write_c3d, write_trc, Keypoints2dByFrame, OutputFormat, Track, TrcAxes,
 };
-use crate::pipeline::{relabel_mirrored, rig_units, Clip, Pipeline, DEFAULT_KEYPOINT_SCORE};
+use crate::pipeline::{
+    null_frames, relabel_mirrored, rig_units, Clip, Pipeline, DEFAULT_KEYPOINT_SCORE,
+};
 use crate::rigfit::CameraHealth;
 use crate::schema::{FrameOutput, Method, TriangulateOptions};
 use crate::skeleton::{fit_skeleton, FitReport};
@@ -575,17 +577,10 @@ pub fn write_outputs(
         };
         let json = serde_json::to_vec(&file).map_err(|e| failed(&path("skeleton.json"), &e))?;
         save(path("skeleton.json"), json, &mut written)?;
-        let fitted_frames: Vec<FrameOutput> = fit
-            .keypoints3d
-            .iter()
-            .map(|points| FrameOutput {
-                keypoints3d: points.clone(),
-                covariance: vec![None; points.len()],
-                reprojection_error_px: vec![None; points.len()],
-                views_used: vec![Vec::new(); points.len()],
-                views_discounted: Vec::new(),
-            })
-            .collect();
+        let mut fitted_frames = null_frames(fit.keypoints3d.len(), output.joints.len());
+        for (frame, points) in fitted_frames.iter_mut().zip(&fit.keypoints3d) {
+            frame.keypoints3d.clone_from(points);
+        }
         let mut trc = Vec::new();
         write_trc(
             &mut trc,

@@ -236,6 +236,12 @@ fn initial_pose(
     use Site::Keypoint as K;
     let at = |site: Site| site_position(site, names, frame);
     let dir = |a: Site, b: Site| Some(at(b)? - at(a)?);
+    // From a joint's keypoint to its first child's (the bone it turns).
+    let marker = |j: usize| {
+        let k = skeleton.marker_index[j]?;
+        frame.get(k).copied().flatten().map(|o| o.position)
+    };
+    let to_child = |j: usize| Some(marker(first_child(skeleton, j)?)? - marker(j)?);
     let n = skeleton.joints.len();
     let mut local = previous.local.clone();
     let mut global: Vec<Rotation3<f64>> = Vec::with_capacity(n);
@@ -261,48 +267,25 @@ fn initial_pose(
                 let nose = dir(super::HEAD, K("nose"))?;
                 frame_from(x, nose.cross(&x))
             }),
-            "LeftUpLeg" => limb_frame(
-                dir(K("left_hip"), K("left_knee")),
-                dir(K("left_knee"), K("left_ankle")),
-                &parent,
-                Limb::Leg,
-            ),
-            "RightUpLeg" => limb_frame(
-                dir(K("right_hip"), K("right_knee")),
-                dir(K("right_knee"), K("right_ankle")),
-                &parent,
-                Limb::Leg,
-            ),
-            "LeftArm" => limb_frame(
-                dir(K("left_shoulder"), K("left_elbow")),
-                dir(K("left_elbow"), K("left_wrist")),
-                &parent,
-                Limb::LeftArm,
-            ),
-            "RightArm" => limb_frame(
-                dir(K("right_shoulder"), K("right_elbow")),
-                dir(K("right_elbow"), K("right_wrist")),
-                &parent,
-                Limb::RightArm,
-            ),
-            "LeftFoot" => dir(K("left_ankle"), K("left_foot_index"))
-                .and_then(|d| Some(swing(parent * Vector3::z(), d)? * parent)),
-            "RightFoot" => dir(K("right_ankle"), K("right_foot_index"))
-                .and_then(|d| Some(swing(parent * Vector3::z(), d)? * parent)),
+            "LeftUpLeg" | "RightUpLeg" | "LeftArm" | "RightArm" => {
+                let limb = match joint.name {
+                    "LeftArm" => Limb::LeftArm,
+                    "RightArm" => Limb::RightArm,
+                    _ => Limb::Leg,
+                };
+                let lower = first_child(skeleton, i).and_then(to_child);
+                limb_frame(to_child(i), lower, &parent, limb)
+            }
+            "LeftFoot" | "RightFoot" => {
+                to_child(i).and_then(|d| Some(swing(parent * Vector3::z(), d)? * parent))
+            }
             _ => None,
         };
         match (joint.dof, wanted) {
             (Dof::Fixed, _) => local[i] = Rotation3::identity(),
             (Dof::Ball, Some(g)) => local[i] = parent.inverse() * g,
             (Dof::Hinge { axis, min, max }, _) => {
-                let ends = match joint.name {
-                    "LeftLeg" => dir(K("left_knee"), K("left_ankle")),
-                    "RightLeg" => dir(K("right_knee"), K("right_ankle")),
-                    "LeftForeArm" => dir(K("left_elbow"), K("left_wrist")),
-                    "RightForeArm" => dir(K("right_elbow"), K("right_wrist")),
-                    _ => None,
-                };
-                if let Some(v) = ends {
+                if let Some(v) = to_child(i) {
                     let rest = Vector3::from(joint_child_direction(skeleton, i));
                     let v_local = parent.inverse() * v;
                     let angle = hinge_angle(axis, rest, v_local).clamp(min, max);
@@ -317,13 +300,14 @@ fn initial_pose(
     Pose { root, local }
 }
 
+/// A joint's first child.
+fn first_child(skeleton: &Skeleton, joint: usize) -> Option<usize> {
+    skeleton.joints.iter().position(|j| j.parent == Some(joint))
+}
+
 /// The rest direction of a joint's first child.
 fn joint_child_direction(skeleton: &Skeleton, joint: usize) -> [f64; 3] {
-    skeleton
-        .joints
-        .iter()
-        .find(|j| j.parent == Some(joint))
-        .map_or([0.0, -1.0, 0.0], |j| j.direction)
+    first_child(skeleton, joint).map_or([0.0, -1.0, 0.0], |c| skeleton.joints[c].direction)
 }
 
 /// The angle about `axis` that turns `rest` closest to `v`.
