@@ -8,6 +8,7 @@
 //! stage costs.
 
 pub mod api;
+pub mod associate;
 pub mod calib;
 pub mod camera;
 pub mod compiler;

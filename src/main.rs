@@ -50,6 +50,39 @@ enum Command {
     /// off) from the person in view, and a bundle adjustment of the extrinsics
     /// (optionally focal lengths) written as a calibration file.
     RefineRig(RefineRigArgs),
+    /// Benchmark several people: the synthetic multi-person set through the
+    /// multi-person `/v1/triangulate` path (association, ids, each person's
+    /// solve) against solving each actor alone; a JSON report.
+    EvalPersons(EvalPersonsArgs),
+}
+
+#[derive(Args)]
+struct EvalPersonsArgs {
+    /// The set (`training/scripts/make_multiperson_set.py`).
+    #[arg(long, default_value = "training/.cache/bench/multiperson_v1.json")]
+    set: PathBuf,
+    /// Methods (as `upose3d eval`: mle, upose3d, mle+temporal, …).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "mle,upose3d,mle+temporal"
+    )]
+    methods: Vec<String>,
+    /// The temporal methods' acceleration prior.
+    #[arg(long, default_value = "auto")]
+    acceleration_sd: upose3d::schema::NumberOrAuto,
+    /// Score only the first N clips.
+    #[arg(long)]
+    limit: Option<usize>,
+    /// The report.
+    #[arg(long, default_value = "docs/benchmarks/multiperson.json")]
+    out: PathBuf,
+    #[arg(long, default_value = "models")]
+    models: PathBuf,
+    #[arg(long, env = "UPOSE3D_ORT_LIB")]
+    ort_lib: Option<PathBuf>,
+    #[arg(long, default_value_t = 1)]
+    intra_threads: usize,
 }
 
 /// The calibration file of an offline command.
@@ -219,6 +252,7 @@ fn main() -> anyhow::Result<()> {
         Command::Run(args) => runtime.block_on(run(args))?,
         Command::Eval(args) => runtime.block_on(eval(args))?,
         Command::RefineRig(args) => runtime.block_on(refine_rig(args))?,
+        Command::EvalPersons(args) => runtime.block_on(eval_persons(args))?,
     }
     Ok(())
 }
@@ -555,6 +589,63 @@ fn eval_methods(names: &[String]) -> anyhow::Result<Vec<EvalMethod>> {
             })
         })
         .collect()
+}
+
+async fn eval_persons(args: EvalPersonsArgs) -> anyhow::Result<()> {
+    use upose3d::eval::persons::{evaluate_persons, PersonsEvalFile, PersonsSet};
+    let methods = eval_methods(&args.methods)?;
+    if !args.set.is_file() {
+        bail!(
+            "{} is missing: make it with `.venv/bin/python training/scripts/make_multiperson_set.py`",
+            args.set.display()
+        );
+    }
+    let mut set = PersonsSet::read(&args.set)?;
+    if let Some(limit) = args.limit {
+        set.clips.truncate(limit);
+    }
+    let pipeline = offline_pipeline(
+        &args.models,
+        args.ort_lib.as_deref(),
+        args.intra_threads,
+        (None, None, None),
+        (None, None),
+    )?;
+    let mut reports = Vec::new();
+    for method in methods {
+        let started = Instant::now();
+        let report = evaluate_persons(&pipeline, &set, method, args.acceleration_sd).await?;
+        eprintln!(
+            "{:<18} found {:>6.2} % ({}/{})  id switches {}  with bystander {}  mixed {}  split {}  MPJPE {:.1} mm vs alone {:.1} (x{:.3})  association {:.3} ms/frame  [{:.0} s]",
+            report.method,
+            100.0 * report.found_fraction,
+            report.found,
+            report.actor_frames,
+            report.id_switches,
+            report.persons_with_bystander,
+            report.mixed_persons,
+            report.split_persons,
+            report.mpjpe_mm,
+            report.solo_mpjpe_mm,
+            report.mpjpe_ratio,
+            report.association_ms_per_frame,
+            started.elapsed().as_secs_f64()
+        );
+        reports.push(report);
+    }
+    let file = PersonsEvalFile {
+        set: args.set.clone(),
+        generator: set.generator.clone(),
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+        git_head: git_head(),
+        models: report::model_files(&args.models),
+        reports,
+    };
+    let json = serde_json::to_string_pretty(&file)?;
+    std::fs::write(&args.out, json + "\n")
+        .with_context(|| format!("writing {}", args.out.display()))?;
+    eprintln!("wrote {}", args.out.display());
+    Ok(())
 }
 
 async fn eval(args: EvalArgs) -> anyhow::Result<()> {

@@ -257,7 +257,8 @@ fn view_input(
         .unzip();
     ViewInput {
         camera: spec.name.clone(),
-        keypoints,
+        keypoints: Some(keypoints),
+        persons: None,
         sigma: Some(sigma),
         scores: None,
     }

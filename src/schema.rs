@@ -223,20 +223,41 @@ pub enum FitWord {
     Fit,
 }
 
-/// One view of one frame: 2D keypoints in raw (distorted) image pixels.
+/// One view of one frame: 2D keypoints in raw (distorted) image pixels, of one
+/// person (`keypoints`) or of every person the view saw (`persons`).
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ViewInput {
     /// Camera name in the rig.
     pub camera: String,
-    /// One `[u, v]` or null per request joint.
-    #[schema(value_type = Vec<Option<Vec<f64>>>)]
-    pub keypoints: Vec<Option<[f64; 2]>>,
+    /// One `[u, v]` or null per request joint (one person; or give `persons`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Vec<Option<Vec<f64>>>>)]
+    pub keypoints: Option<Vec<Option<[f64; 2]>>>,
+    /// Every person the view saw, in any order (the server associates them
+    /// across views); instead of `keypoints`, `sigma` and `scores`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub persons: Option<Vec<PersonInput>>,
     /// Optional per-axis standard deviation `[su, sv]` in pixels, one per joint.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schema(value_type = Option<Vec<Option<Vec<f64>>>>)]
     pub sigma: Option<Vec<Option<[f64; 2]>>>,
     /// Optional detection confidence in [0, 1], one per joint; used when `sigma` is absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scores: Option<Vec<Option<f64>>>,
+}
+
+/// One person of a view (`views[].persons[]`): keypoints and their sigma or
+/// scores, as a single-person view gives them.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PersonInput {
+    /// One `[u, v]` or null per request joint.
+    #[schema(value_type = Vec<Option<Vec<f64>>>)]
+    pub keypoints: Vec<Option<[f64; 2]>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Vec<Option<Vec<f64>>>>)]
+    pub sigma: Option<Vec<Option<[f64; 2]>>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scores: Option<Vec<Option<f64>>>,
 }
@@ -264,6 +285,16 @@ pub struct TriangulateRequest {
     pub frames: Vec<FrameInput>,
     #[serde(default)]
     pub options: TriangulateOptions,
+}
+
+impl TriangulateRequest {
+    /// Whether any view lists `persons` (the answer is then per person).
+    pub fn has_persons(&self) -> bool {
+        self.frames
+            .iter()
+            .flat_map(|f| &f.views)
+            .any(|v| v.persons.is_some())
+    }
 }
 
 /// 3D results of one frame; every list has one entry per joint.
@@ -372,6 +403,76 @@ pub struct TriangulateResponse {
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub warnings: Vec<String>,
     /// Milliseconds per stage and in total.
+    pub timing_ms: BTreeMap<String, f64>,
+}
+
+/// One 3D person of one frame (requests with `persons`).
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct PersonOutput {
+    /// Stable across the request's frames while the person is tracked.
+    pub id: u32,
+    #[serde(flatten)]
+    pub pose: FrameOutput,
+    /// Per camera, the index of the 2D person (in that view's `persons`) it took.
+    pub views_2d: BTreeMap<String, usize>,
+}
+
+/// Why a 2D person made no 3D person.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum UnmatchedReason {
+    /// No person of another view is consistent with it (e.g. a bystander seen once).
+    NoMatch,
+    /// Fewer valid keypoints than the association needs (3).
+    TooFewKeypoints,
+    /// The same keypoints as an earlier person of the view (`duplicate_of`).
+    Duplicate,
+}
+
+/// A 2D person that is in no 3D person of its frame.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct UnmatchedOutput {
+    pub camera: String,
+    /// Its index in that view's `persons`.
+    pub person: usize,
+    pub reason: UnmatchedReason,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duplicate_of: Option<usize>,
+}
+
+/// The 3D persons of one frame.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct PersonsFrameOutput {
+    pub persons: Vec<PersonOutput>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub unmatched: Vec<UnmatchedOutput>,
+}
+
+/// One person over the request: where it was seen and what its own solve said.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct TrackOutput {
+    pub id: u32,
+    pub first_frame: usize,
+    pub last_frame: usize,
+    /// Frames the person was found in.
+    pub frames: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub temporal_prior: Option<TemporalPriorOutput>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma_scale: Option<Vec<f64>>,
+}
+
+/// The response of `/v1/triangulate` when its views list `persons`.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct PersonsResponse {
+    pub joints: Vec<String>,
+    pub units: String,
+    pub method: Method,
+    pub frames: Vec<PersonsFrameOutput>,
+    /// Every person found, by id.
+    pub tracks: Vec<TrackOutput>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
     pub timing_ms: BTreeMap<String, f64>,
 }
 

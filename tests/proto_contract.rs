@@ -8,7 +8,9 @@ use std::path::PathBuf;
 
 use serde_json::Value;
 use upose3d::api::error::ErrorBody;
-use upose3d::schema::{PosesRequest, PosesResponse, TriangulateRequest, TriangulateResponse};
+use upose3d::schema::{
+    PersonsResponse, PosesRequest, PosesResponse, TriangulateRequest, TriangulateResponse,
+};
 
 fn repo_file(path: &str) -> String {
     let full = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(path);
@@ -64,6 +66,9 @@ fn decode_wire(text: &str, origin: &str) -> Value {
         let request: TriangulateRequest = serde_json::from_value(value.clone())
             .unwrap_or_else(|e| panic!("{origin}: TriangulateRequest: {e}"));
         assert!(!request.frames.is_empty(), "{origin}");
+    } else if value.get("tracks").is_some() {
+        serde_json::from_value::<PersonsResponse>(value.clone())
+            .unwrap_or_else(|e| panic!("{origin}: PersonsResponse: {e}"));
     } else if value.get("views_2d").is_some() {
         serde_json::from_value::<PosesResponse>(value.clone())
             .unwrap_or_else(|e| panic!("{origin}: PosesResponse: {e}"));
@@ -90,6 +95,8 @@ fn design_examples_decode_into_the_wire_types() {
         "triangulate-response.json",
         "poses-request.json",
         "poses-response.json",
+        "triangulate-persons-request.json",
+        "triangulate-persons-response.json",
         "error.json",
     ] {
         decode_wire(&repo_file(&format!("docs/examples/{file}")), file);
@@ -130,6 +137,8 @@ fn proto_names_every_wire_field() {
         "triangulate-response.json",
         "poses-request.json",
         "poses-response.json",
+        "triangulate-persons-request.json",
+        "triangulate-persons-response.json",
         "error.json",
     ] {
         keys(
@@ -137,9 +146,20 @@ fn proto_names_every_wire_field() {
             &mut used,
         );
     }
-    // Maps (timing_ms) carry free keys, not fields.
-    for free in ["total", "dlt", "mle", "compiler", "decode", "estimator2d"] {
-        used.remove(free);
+    // Maps (timing_ms, views_2d) carry free keys, not fields.
+    let cameras = ["cam00", "cam01", "cam02", "cam03"];
+    let stages = [
+        "total",
+        "dlt",
+        "mle",
+        "compiler",
+        "decode",
+        "estimator2d",
+        "association",
+        "rig_health",
+    ];
+    for free in stages.iter().chain(&cameras) {
+        used.remove(*free);
     }
     let missing: Vec<_> = used.difference(&fields).collect();
     assert!(

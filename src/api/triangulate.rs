@@ -6,17 +6,22 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use axum::extract::State;
+use axum::response::{IntoResponse, Response};
 use axum::Json;
 
 use super::error::{ApiError, ApiJson, ErrorBody};
 use super::AppState;
 use crate::camera::CameraSpec;
-use crate::pipeline::{validate, StageTimes};
-use crate::schema::{TriangulateRequest, TriangulateResponse};
+use crate::pipeline::{validate, validate_persons, StageTimes};
+use crate::schema::{PersonsResponse, TriangulateRequest, TriangulateResponse};
 
-/// Triangulate 2D keypoints of calibrated views into 3D.
+/// Triangulate 2D keypoints of calibrated views into 3D: one person per view
+/// (`keypoints`), or every person of each view (`persons`), associated across
+/// views and tracked over the frames.
 #[utoipa::path(post, path = "/v1/triangulate", tag = "pose", request_body = TriangulateRequest, responses(
-    (status = 200, body = TriangulateResponse),
+    (status = 200, description = "`TriangulateResponse`; `PersonsResponse` when the views list `persons`", content(
+        (TriangulateResponse = "application/json"),
+        (PersonsResponse = "application/json"))),
     (status = 400, description = "malformed JSON", body = ErrorBody),
     (status = 413, description = "too large", body = ErrorBody),
     (status = 422, description = "semantically invalid; `field` names the JSON path", body = ErrorBody),
@@ -24,15 +29,16 @@ use crate::schema::{TriangulateRequest, TriangulateResponse};
 pub async fn triangulate(
     State(state): State<Arc<AppState>>,
     ApiJson(request): ApiJson<TriangulateRequest>,
-) -> Result<Json<TriangulateResponse>, ApiError> {
+) -> Result<Response, ApiError> {
     let started = Instant::now();
     let specs = resolve_cameras(&state, request.cameras.as_ref(), request.rig.as_ref())?;
+    if request.has_persons() {
+        return triangulate_persons(&state, specs, &request, started).await;
+    }
     let method = request.options.method;
     let clip = validate(specs, &request)?;
     let (clip, solved) = state.pipeline.solve_clip(clip, &request.options).await?;
     record_stages(&state, &solved.stages);
-    let mut timing_ms = solved.stages.to_ms();
-    timing_ms.insert("total".to_string(), started.elapsed().as_secs_f64() * 1e3);
     Ok(Json(TriangulateResponse {
         joints: clip.joints,
         units: clip.units,
@@ -41,8 +47,38 @@ pub async fn triangulate(
         temporal_prior: solved.temporal_prior,
         sigma_scale: solved.sigma_scale,
         warnings: solved.warnings,
-        timing_ms,
-    }))
+        timing_ms: timing_ms(&solved.stages, started),
+    })
+    .into_response())
+}
+
+/// The multi-person answer: every person of every frame, with stable ids.
+async fn triangulate_persons(
+    state: &AppState,
+    specs: Vec<CameraSpec>,
+    request: &TriangulateRequest,
+    started: Instant,
+) -> Result<Response, ApiError> {
+    let clip = validate_persons(specs, request)?;
+    let (clip, solved) = state.pipeline.solve_persons(clip, &request.options).await?;
+    record_stages(state, &solved.stages);
+    Ok(Json(PersonsResponse {
+        joints: clip.joints,
+        units: clip.units,
+        method: request.options.method,
+        frames: solved.frames,
+        tracks: solved.tracks,
+        warnings: solved.warnings,
+        timing_ms: timing_ms(&solved.stages, started),
+    })
+    .into_response())
+}
+
+/// Milliseconds per stage and in total since `started`.
+fn timing_ms(stages: &StageTimes, started: Instant) -> std::collections::BTreeMap<String, f64> {
+    let mut timing_ms = stages.to_ms();
+    timing_ms.insert("total".to_string(), started.elapsed().as_secs_f64() * 1e3);
+    timing_ms
 }
 
 /// Records every stage a request ran in the metrics and the latency statistics.

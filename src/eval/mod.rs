@@ -11,6 +11,7 @@
 //! - [`plot`]: the PNG charts.
 
 pub mod metrics;
+pub mod persons;
 pub mod plot;
 pub mod report;
 pub mod run;

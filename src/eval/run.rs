@@ -9,7 +9,7 @@ use serde::Serialize;
 use super::set::BenchSet;
 use super::EvalError;
 use crate::pipeline::{validate, Clip, Pipeline};
-use crate::schema::{BoneLengths, FitWord, Method, NumberOrAuto};
+use crate::schema::{BoneLengths, FitWord, Method, NumberOrAuto, TriangulateOptions};
 use crate::triangulate::{self, ExclusionParams, TriangulationParams};
 
 /// A method of the benchmark: the four `/v1/triangulate` methods and Pose2Sim's
@@ -85,13 +85,25 @@ impl EvalMethod {
         )
     }
 
+    /// Sets the options the method adds to its served method: the acceleration
+    /// prior (temporal methods), the fitted bone lengths (`+bones`).
+    pub fn set_options(self, options: &mut TriangulateOptions, acceleration_sd: NumberOrAuto) {
+        options.method = self.served().unwrap_or_default();
+        if self.temporal() {
+            options.acceleration_sd = Some(acceleration_sd);
+        }
+        if self.bones() {
+            options.bone_lengths = Some(BoneLengths::Fit(FitWord::Fit));
+        }
+    }
+
     /// Parses a method name.
     pub fn from_name(name: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|m| m.name() == name)
     }
 
     /// The `/v1/triangulate` method; `None` for the baseline the server does not serve.
-    fn served(self) -> Option<Method> {
+    pub fn served(self) -> Option<Method> {
         match self {
             EvalMethod::Dlt => Some(Method::Dlt),
             EvalMethod::Ransac => Some(Method::Ransac),
@@ -144,12 +156,7 @@ pub async fn predict(
     };
     for sample in &set.samples {
         let mut request = set.request(sample, frames.clone(), method.served().unwrap_or_default());
-        if method.temporal() {
-            request.options.acceleration_sd = Some(acceleration_sd);
-        }
-        if method.bones() {
-            request.options.bone_lengths = Some(BoneLengths::Fit(FitWord::Fit));
-        }
+        method.set_options(&mut request.options, acceleration_sd);
         let failed = |message: String| EvalError::Sample {
             method: method.name(),
             sample: sample.id,

@@ -138,7 +138,8 @@ pub fn validate_min_views(min_views: Option<usize>) -> Result<(), PipelineError>
     }
 }
 
-fn validate_sizes(request: &TriangulateRequest, cameras: usize) -> Result<(), PipelineError> {
+/// A request holds at least one frame and at most [`MAX_FRAMES`].
+pub(super) fn validate_frame_count(request: &TriangulateRequest) -> Result<(), PipelineError> {
     if request.frames.is_empty() {
         return Err(PipelineError::invalid(
             "frames",
@@ -151,6 +152,11 @@ fn validate_sizes(request: &TriangulateRequest, cameras: usize) -> Result<(), Pi
             format!("{} frames; at most {MAX_FRAMES}", request.frames.len()),
         ));
     }
+    Ok(())
+}
+
+fn validate_sizes(request: &TriangulateRequest, cameras: usize) -> Result<(), PipelineError> {
+    validate_frame_count(request)?;
     let keypoints = request.frames.len() * cameras * request.joints.len();
     if keypoints > MAX_KEYPOINTS {
         return Err(PipelineError::too_large(format!(
@@ -160,22 +166,32 @@ fn validate_sizes(request: &TriangulateRequest, cameras: usize) -> Result<(), Pi
     Ok(())
 }
 
-/// Checks everything about a 2D request and returns the clip in camera order.
-pub fn validate(
-    specs: Vec<CameraSpec>,
+/// A request's cameras (at least 2) and their unit, after checking its joints
+/// and `min_views`.
+pub(super) fn request_rig(
+    specs: &[CameraSpec],
     request: &TriangulateRequest,
-) -> Result<Clip, PipelineError> {
+) -> Result<(Vec<Camera>, String), PipelineError> {
     if specs.len() < triangulate::MIN_VIEWS {
         return Err(PipelineError::invalid(
             "cameras",
             format!("{} camera(s); triangulation needs at least 2", specs.len()),
         ));
     }
-    let cameras = rig_cameras(&specs)?;
-    let units = rig_units(&specs)?;
+    let cameras = rig_cameras(specs)?;
+    let units = rig_units(specs)?;
     validate_joints(&request.joints)?;
-    validate_sizes(request, cameras.len())?;
     validate_min_views(request.options.min_views)?;
+    Ok((cameras, units))
+}
+
+/// Checks everything about a 2D request and returns the clip in camera order.
+pub fn validate(
+    specs: Vec<CameraSpec>,
+    request: &TriangulateRequest,
+) -> Result<Clip, PipelineError> {
+    let (cameras, units) = request_rig(&specs, request)?;
+    validate_sizes(request, cameras.len())?;
     let threshold = score_threshold(&request.options)?;
     let frames = request
         .frames
@@ -193,7 +209,7 @@ pub fn validate(
     })
 }
 
-fn score_threshold(options: &TriangulateOptions) -> Result<f64, PipelineError> {
+pub(super) fn score_threshold(options: &TriangulateOptions) -> Result<f64, PipelineError> {
     match options.score_threshold {
         None => Ok(0.0),
         Some(t) if t.is_finite() && (0.0..=1.0).contains(&t) => Ok(t),
@@ -274,17 +290,51 @@ fn check_len(len: usize, joints: usize, field: &str) -> Result<(), PipelineError
     }
 }
 
-/// Keypoints and sigma of one view. Sigma comes from `sigma` when given, else from
-/// `scores` (`sigma_from_score`), else `DEFAULT_SIGMA_PX`; a keypoint whose score is
-/// zero or below the threshold is missing.
+/// Keypoints and sigma of a single-person view (`keypoints`, `sigma`, `scores`).
 fn view_observations(
     view: &ViewInput,
     joints: usize,
     path: &str,
     score_threshold: f64,
 ) -> Result<ViewKeypoints, PipelineError> {
-    check_len(view.keypoints.len(), joints, &format!("{path}.keypoints"))?;
-    let mut keypoints = view.keypoints.clone();
+    if view.persons.is_some() {
+        return Err(PipelineError::invalid(
+            format!("{path}.persons"),
+            "this request takes one person per view: give `keypoints`",
+        ));
+    }
+    let keypoints = view.keypoints.as_deref().ok_or_else(|| {
+        PipelineError::invalid(
+            format!("{path}.keypoints"),
+            "missing: give `keypoints` (or `persons`)",
+        )
+    })?;
+    let person = PersonParts {
+        keypoints,
+        sigma: view.sigma.as_deref(),
+        scores: view.scores.as_deref(),
+    };
+    person_observations(&person, joints, path, score_threshold)
+}
+
+/// The keypoints of one 2D person and their sigma or scores, as the wire gives them.
+pub struct PersonParts<'a> {
+    pub keypoints: &'a [Option<[f64; 2]>],
+    pub sigma: Option<&'a [Option<[f64; 2]>]>,
+    pub scores: Option<&'a [Option<f64>]>,
+}
+
+/// Keypoints and sigma of one 2D person. Sigma comes from `sigma` when given, else
+/// from `scores` (`sigma_from_score`), else `DEFAULT_SIGMA_PX`; a keypoint whose
+/// score is zero or below the threshold is missing. Errors name fields under `path`.
+pub fn person_observations(
+    person: &PersonParts,
+    joints: usize,
+    path: &str,
+    score_threshold: f64,
+) -> Result<ViewKeypoints, PipelineError> {
+    check_len(person.keypoints.len(), joints, &format!("{path}.keypoints"))?;
+    let mut keypoints = person.keypoints.to_vec();
     for (k, point) in keypoints.iter().enumerate() {
         if point.is_some_and(|p| !p.iter().all(|x| x.is_finite())) {
             return Err(PipelineError::invalid(
@@ -294,7 +344,7 @@ fn view_observations(
         }
     }
     let mut sigma = vec![[DEFAULT_SIGMA_PX; 2]; joints];
-    if let Some(scores) = &view.scores {
+    if let Some(scores) = person.scores {
         check_len(scores.len(), joints, &format!("{path}.scores"))?;
         for (k, score) in scores.iter().enumerate() {
             let Some(score) = *score else { continue };
@@ -310,7 +360,7 @@ fn view_observations(
             sigma[k] = [sigma_from_score(score); 2];
         }
     }
-    if let Some(given) = &view.sigma {
+    if let Some(given) = person.sigma {
         check_len(given.len(), joints, &format!("{path}.sigma"))?;
         for (k, s) in given.iter().enumerate() {
             let Some(s) = *s else { continue };

@@ -17,6 +17,7 @@ mod clip;
 mod error;
 mod images;
 mod output;
+mod persons;
 mod poses;
 mod rig;
 mod solve;
@@ -37,6 +38,7 @@ pub use images::{
     MAX_REQUEST_PIXELS, MAX_VIEW_IMAGES, SIZE_TOLERANCE,
 };
 pub use output::null_frames;
+pub use persons::{validate_persons, PersonsClip, SolvedPersons, MAX_PERSONS_PER_VIEW};
 pub use poses::DEFAULT_KEYPOINT_SCORE;
 pub use rig::{clip_health, health_warnings, refine_clip, refine_clip_now, MAX_HEALTH_POINTS};
 pub use solve::{solve_without_compiler, Solved, DEFAULT_MAX_SIGMA_3D_MM, MAX_TEMPORAL_FRAMES};
@@ -143,6 +145,16 @@ impl StageTimes {
 
     pub fn iter(&self) -> impl Iterator<Item = (&'static str, Duration)> + '_ {
         self.0.iter().copied()
+    }
+
+    /// Adds `other`'s times to the stages of the same name (appending new ones).
+    pub fn add(&mut self, other: &StageTimes) {
+        for (stage, elapsed) in other.iter() {
+            match self.0.iter_mut().find(|(s, _)| *s == stage) {
+                Some((_, total)) => *total += elapsed,
+                None => self.0.push((stage, elapsed)),
+            }
+        }
     }
 
     /// Milliseconds per stage, as the responses' `timing_ms` (a stage that ran

@@ -46,7 +46,7 @@ enum Solve {
 }
 
 /// Millimetres in one unit of `units` (`mm` when unstated).
-fn mm_per_unit(units: &str) -> f64 {
+pub(super) fn mm_per_unit(units: &str) -> f64 {
     match units {
         "m" => 1000.0,
         "cm" => 10.0,

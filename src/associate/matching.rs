@@ -1,0 +1,879 @@
+//! Association of one frame: which 2D persons of different views are the same
+//! person. Every pair of persons in two views seeds a hypothesis when their
+//! keypoints triangulate consistently; a hypothesis grows by the person of each
+//! further view that its 3D reprojects onto; hypotheses are accepted greedily,
+//! most views first and then least cost, and never take two persons of one view
+//! or a person already taken. Errors are reprojection errors relative to the 2D
+//! person's size, so one threshold holds near and far from the cameras.
+
+use nalgebra::{Matrix3, SVector, Vector2, Vector3};
+
+use crate::camera::Camera;
+
+/// Person size (undistorted pixels, the diagonal of its keypoints' box) below
+/// which errors are measured against this floor instead.
+const MIN_PERSON_SIZE_PX: f64 = 16.0;
+/// Determinant of the rays' normal matrix below which a joint's rays are parallel.
+const MIN_RAY_NORMAL_DETERMINANT: f64 = 1e-9;
+/// The quantile of a member's joint errors that is its cost: below the median,
+/// so a third of its joints may be swapped, occluded or replaced by an
+/// occluder's and it still counts as that person.
+const MEMBER_QUANTILE: f64 = 0.35;
+/// A member whose median joint error is beyond this times the threshold is not
+/// that person, whatever its better joints say.
+const MEDIAN_FACTOR: f64 = 1.5;
+/// A group's joint is kept in its rough 3D when every member that saw it is
+/// within this times the threshold.
+const CONSISTENT_FACTOR: f64 = 2.0;
+/// Loose first test on persons' keypoint means, relative to the person's size:
+/// far beyond any one person's pose, well short of two people's distance.
+const CENTROID_GATE: f64 = 0.35;
+/// Relative error given to a joint that projects behind a camera.
+const BEHIND_CAMERA_ERROR: f64 = 1.0;
+
+/// Settings of the association.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AssociationParams {
+    /// Largest median reprojection error of a member, relative to its size.
+    pub max_relative_error: f64,
+    /// Fewest joints two persons (or a person and a hypothesis) must share.
+    pub min_common_joints: usize,
+}
+
+/// Default `max_relative_error`: a tenth of a person's size (about 20 px for a
+/// person 200 px tall); persons side by side differ by more than that in at
+/// least one view of a rig that surrounds them.
+pub const DEFAULT_MAX_RELATIVE_ERROR: f64 = 0.1;
+/// Default `min_common_joints`.
+pub const DEFAULT_MIN_COMMON_JOINTS: usize = 3;
+
+impl Default for AssociationParams {
+    fn default() -> Self {
+        AssociationParams {
+            max_relative_error: DEFAULT_MAX_RELATIVE_ERROR,
+            min_common_joints: DEFAULT_MIN_COMMON_JOINTS,
+        }
+    }
+}
+
+/// One 3D person of a frame: the 2D person it took in each view (or none) and a
+/// rough 3D per joint (least-squares intersection of the members' rays).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Group {
+    /// Per view, the index of the 2D person taken.
+    pub members: Vec<Option<usize>>,
+    pub joints: Vec<Option<Vector3<f64>>>,
+    /// Mean over the members of their median relative reprojection error.
+    pub cost: f64,
+}
+
+impl Group {
+    /// How many views the group took a person from.
+    pub fn view_count(&self) -> usize {
+        self.members.iter().flatten().count()
+    }
+}
+
+/// Why a 2D person took part in no group.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Unmatched {
+    /// Fewer valid keypoints than `min_common_joints`.
+    TooFewKeypoints,
+    /// No person of another view is consistent with it.
+    NoMatch,
+}
+
+/// The association of one frame.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct FrameAssociation {
+    pub groups: Vec<Group>,
+    /// `(view, person, why)` of every 2D person in no group.
+    pub unmatched: Vec<(usize, usize, Unmatched)>,
+}
+
+/// A 2D person's keypoints in the forms the geometry needs.
+struct Prepared {
+    undistorted: Vec<Option<Vector2<f64>>>,
+    /// Per joint, the ray's origin and unit direction in the world.
+    rays: Vec<Option<(Vector3<f64>, Vector3<f64>)>>,
+    size: f64,
+    valid: usize,
+    /// The mean of the keypoints (undistorted pixels) and the ray through it.
+    centroid: Option<(Vector2<f64>, (Vector3<f64>, Vector3<f64>))>,
+}
+
+impl Prepared {
+    fn new(camera: &Camera, keypoints: &[Option<[f64; 2]>]) -> Self {
+        let mut undistorted = Vec::with_capacity(keypoints.len());
+        let mut rays = Vec::with_capacity(keypoints.len());
+        for keypoint in keypoints {
+            let normalized = keypoint.and_then(|[u, v]| {
+                camera
+                    .normalized_from_raw_pixel(&Vector2::new(u, v))
+                    .ok()
+                    .filter(|n| n.iter().all(|x| x.is_finite()))
+            });
+            undistorted.push(normalized.map(|n| camera.intrinsics().pixel_from_normalized(&n)));
+            rays.push(normalized.map(|n| {
+                let ray = camera.ray_through_normalized(&n);
+                (ray.origin_in_world, ray.direction_in_world)
+            }));
+        }
+        let valid = undistorted.iter().flatten().count();
+        let centroid = (valid > 0).then(|| {
+            let mean = undistorted.iter().flatten().sum::<Vector2<f64>>() / valid as f64;
+            let ray =
+                camera.ray_through_normalized(&camera.intrinsics().normalized_from_pixel(&mean));
+            (mean, (ray.origin_in_world, ray.direction_in_world))
+        });
+        Prepared {
+            size: box_diagonal(&undistorted).max(MIN_PERSON_SIZE_PX),
+            undistorted,
+            rays,
+            valid,
+            centroid,
+        }
+    }
+}
+
+/// The diagonal of the box around the points (0 when there are none).
+fn box_diagonal<const D: usize>(points: &[Option<SVector<f64, D>>]) -> f64 {
+    let mut low = SVector::<f64, D>::repeat(f64::INFINITY);
+    let mut high = SVector::<f64, D>::repeat(f64::NEG_INFINITY);
+    for p in points.iter().flatten() {
+        low = low.inf(p);
+        high = high.sup(p);
+    }
+    let diagonal = (high - low).norm();
+    if diagonal.is_finite() {
+        diagonal
+    } else {
+        0.0
+    }
+}
+
+/// A pair closer than this fraction of its size (median joint distance) to a
+/// person found with more views is that person seen wrongly.
+const DUPLICATE_FRACTION: f64 = 0.15;
+/// Fraction of a pair's expected box in a further view that some person there
+/// must cover for the pair to be believed (hidden behind, or seen wrongly).
+const MIN_COVERED_FRACTION: f64 = 0.3;
+
+/// An axis-aligned box in undistorted pixels.
+struct PixelBox {
+    low: Vector2<f64>,
+    high: Vector2<f64>,
+}
+
+impl PixelBox {
+    fn of(points: &[Option<Vector2<f64>>]) -> Option<Self> {
+        let mut low = Vector2::repeat(f64::INFINITY);
+        let mut high = Vector2::repeat(f64::NEG_INFINITY);
+        for p in points.iter().flatten() {
+            low = low.inf(p);
+            high = high.sup(p);
+        }
+        (low.x <= high.x && low.y <= high.y).then_some(PixelBox { low, high })
+    }
+
+    /// The fraction of `self`'s area that `other` covers (1 for a point inside).
+    fn covered_fraction(&self, other: &PixelBox) -> f64 {
+        let low = self.low.sup(&other.low);
+        let high = self.high.inf(&other.high);
+        let side = (high - low).map(|x| x.max(0.0));
+        let own = (self.high - self.low).map(|x| x.max(1.0));
+        let overlap_inside = low.x <= high.x && low.y <= high.y;
+        if !overlap_inside {
+            return 0.0;
+        }
+        (side.x.max(1.0) * side.y.max(1.0)) / (own.x * own.y)
+    }
+}
+
+/// The mean of the points there are.
+fn mean_point(points: &[Option<Vector3<f64>>]) -> Option<Vector3<f64>> {
+    let count = points.iter().flatten().count();
+    (count > 0).then(|| points.iter().flatten().sum::<Vector3<f64>>() / count as f64)
+}
+
+/// Median distance between two persons' joints over the joints both have.
+pub fn median_distance(a: &[Option<Vector3<f64>>], b: &[Option<Vector3<f64>>]) -> Option<f64> {
+    let mut distances: Vec<f64> = a
+        .iter()
+        .zip(b)
+        .filter_map(|(p, q)| Some((p.as_ref()? - q.as_ref()?).norm()))
+        .collect();
+    if distances.is_empty() {
+        return None;
+    }
+    Some(median(&mut distances))
+}
+
+/// The point nearest (least squares) to the rays, if they are not parallel.
+fn intersect_rays(rays: &[(Vector3<f64>, Vector3<f64>)]) -> Option<Vector3<f64>> {
+    if rays.len() < 2 {
+        return None;
+    }
+    let mut normal = Matrix3::zeros();
+    let mut rhs = Vector3::zeros();
+    for (origin, direction) in rays {
+        let projector = Matrix3::identity() - direction * direction.transpose();
+        normal += projector;
+        rhs += projector * origin;
+    }
+    if normal.determinant().abs() < MIN_RAY_NORMAL_DETERMINANT {
+        return None;
+    }
+    let point = normal.try_inverse()? * rhs;
+    let in_front = rays
+        .iter()
+        .all(|(origin, direction)| (point - origin).dot(direction) > 0.0);
+    in_front.then_some(point)
+}
+
+/// The associator of one rig: cameras and settings.
+pub struct Associator<'a> {
+    cameras: &'a [Camera],
+    params: AssociationParams,
+}
+
+/// A hypothesis while the frame is being associated.
+#[derive(Clone)]
+struct Hypothesis {
+    members: Vec<Option<usize>>,
+    joints: Vec<Option<Vector3<f64>>>,
+    cost: f64,
+}
+
+impl Hypothesis {
+    fn views(&self) -> usize {
+        self.members.iter().flatten().count()
+    }
+
+    /// Whether `self` should be accepted before `other`: more views, then less cost.
+    fn better_than(&self, other: &Hypothesis) -> bool {
+        (self.views(), -self.cost) > (other.views(), -other.cost)
+    }
+}
+
+impl<'a> Associator<'a> {
+    pub fn new(cameras: &'a [Camera], params: AssociationParams) -> Self {
+        Associator { cameras, params }
+    }
+
+    /// Groups the 2D persons of one frame (`views[camera][person][joint]`, raw
+    /// pixels; one entry per camera) into 3D persons.
+    pub fn associate(&self, views: &[Vec<Vec<Option<[f64; 2]>>>]) -> FrameAssociation {
+        let prepared: Vec<Vec<Prepared>> = self
+            .cameras
+            .iter()
+            .zip(views)
+            .map(|(camera, persons)| persons.iter().map(|p| Prepared::new(camera, p)).collect())
+            .collect();
+        let mut used: Vec<Vec<bool>> = prepared.iter().map(|p| vec![false; p.len()]).collect();
+        let mut seeds = self.seeds(&prepared);
+        seeds.sort_by(|a, b| a.cost.total_cmp(&b.cost));
+        // Grown lazily: a seed whose two persons are both in a hypothesis already
+        // grown this round would grow into it again, so it waits.
+        let mut grown: Vec<Option<Hypothesis>> = vec![None; seeds.len()];
+        let mut rejected = vec![false; seeds.len()];
+        let mut groups: Vec<Group> = Vec::new();
+        loop {
+            let mut candidates: Vec<usize> = Vec::new();
+            for i in 0..seeds.len() {
+                if rejected[i] || takes_used(&seeds[i], &used) {
+                    continue;
+                }
+                if grown[i].as_ref().is_some_and(|h| takes_used(h, &used)) {
+                    grown[i] = None;
+                }
+                if grown[i].is_none() {
+                    let covered = candidates
+                        .iter()
+                        .filter_map(|&c| grown[c].as_ref())
+                        .any(|h| contains_members(h, &seeds[i]));
+                    if covered {
+                        continue;
+                    }
+                    grown[i] = Some(self.grow(&prepared, &seeds[i], &used));
+                }
+                candidates.push(i);
+            }
+            let mut best: Option<usize> = None;
+            for &i in &candidates {
+                let better = match (best, &grown[i]) {
+                    (_, None) => false,
+                    (None, Some(_)) => true,
+                    (Some(b), Some(h)) => grown[b].as_ref().is_none_or(|hb| h.better_than(hb)),
+                };
+                if better {
+                    best = Some(i);
+                }
+            }
+            let Some(best) = best else { break };
+            let Some(accepted) = grown[best].take() else {
+                break;
+            };
+            if accepted.views() == 2 && !self.plausible_pair(&prepared, &accepted, &groups) {
+                rejected[best] = true;
+                continue;
+            }
+            for (view, member) in accepted.members.iter().enumerate() {
+                if let Some(person) = member {
+                    used[view][*person] = true;
+                }
+            }
+            groups.push(Group {
+                joints: self.consistent_joints(&prepared, &accepted),
+                members: accepted.members,
+                cost: accepted.cost,
+            });
+        }
+        let unmatched = unmatched_persons(&prepared, &used, self.params.min_common_joints);
+        FrameAssociation { groups, unmatched }
+    }
+
+    /// Whether a person seen by two views only is believable: two views always
+    /// agree along their epipolar lines, so a pair must also not duplicate a
+    /// person already found with more views, and every further camera it would
+    /// be in view of must show some person where it would be (who may hide it).
+    fn plausible_pair(
+        &self,
+        prepared: &[Vec<Prepared>],
+        pair: &Hypothesis,
+        accepted: &[Group],
+    ) -> bool {
+        if prepared.len() < 3 {
+            return true;
+        }
+        let joints = self.consistent_joints(prepared, pair);
+        let size = box_diagonal(&joints);
+        let duplicates = accepted.iter().any(|group| {
+            median_distance(&joints, &group.joints).is_some_and(|d| d < DUPLICATE_FRACTION * size)
+        });
+        if duplicates {
+            return false;
+        }
+        prepared.iter().enumerate().all(|(view, persons)| {
+            if pair.members[view].is_some() {
+                return true;
+            }
+            let camera = &self.cameras[view];
+            let projected: Vec<Option<Vector2<f64>>> = joints
+                .iter()
+                .map(|j| {
+                    let pixel = camera.project_undistorted(j.as_ref()?).ok()?;
+                    let inside = pixel.x >= 0.0
+                        && pixel.y >= 0.0
+                        && pixel.x <= f64::from(camera.width())
+                        && pixel.y <= f64::from(camera.height());
+                    inside.then_some(pixel)
+                })
+                .collect();
+            let inside = projected.iter().flatten().count();
+            if 2 * inside < joints.iter().flatten().count() {
+                return true;
+            }
+            let Some(expected) = PixelBox::of(&projected) else {
+                return true;
+            };
+            persons.iter().any(|person| {
+                PixelBox::of(&person.undistorted)
+                    .is_some_and(|b| expected.covered_fraction(&b) >= MIN_COVERED_FRACTION)
+            })
+        })
+    }
+
+    /// Every consistent pair of persons in two views, as a two-member hypothesis.
+    fn seeds(&self, prepared: &[Vec<Prepared>]) -> Vec<Hypothesis> {
+        let views = prepared.len();
+        let mut seeds = Vec::new();
+        for first in 0..views {
+            for second in first + 1..views {
+                for (a, pa) in prepared[first].iter().enumerate() {
+                    if pa.valid < self.params.min_common_joints {
+                        continue;
+                    }
+                    for (b, pb) in prepared[second].iter().enumerate() {
+                        if pb.valid < self.params.min_common_joints
+                            || !self.centroids_agree((first, pa), (second, pb))
+                        {
+                            continue;
+                        }
+                        let mut members = vec![None; views];
+                        members[first] = Some(a);
+                        members[second] = Some(b);
+                        if let Some(seed) = self.hypothesis(prepared, members) {
+                            seeds.push(seed);
+                        }
+                    }
+                }
+            }
+        }
+        seeds
+    }
+
+    /// A cheap first test of a pair: the rays through the two persons' keypoint
+    /// means nearly meet (they would for one person, up to its pose).
+    fn centroids_agree(&self, (va, a): (usize, &Prepared), (vb, b): (usize, &Prepared)) -> bool {
+        let (Some((ca, ray_a)), Some((cb, ray_b))) = (a.centroid, b.centroid) else {
+            return false;
+        };
+        let Some(point) = intersect_rays(&[ray_a, ray_b]) else {
+            return false;
+        };
+        [(va, ca, a.size), (vb, cb, b.size)]
+            .iter()
+            .all(|(view, centre, size)| {
+                self.cameras[*view]
+                    .project_undistorted(&point)
+                    .is_ok_and(|pixel| (pixel - centre).norm() <= CENTROID_GATE * size)
+            })
+    }
+
+    /// The hypothesis of these members, if every member is consistent with it.
+    fn hypothesis(
+        &self,
+        prepared: &[Vec<Prepared>],
+        members: Vec<Option<usize>>,
+    ) -> Option<Hypothesis> {
+        let joints = self.triangulate(prepared, &members);
+        let mut total = 0.0;
+        for (view, member) in members.iter().enumerate() {
+            let Some(person) = member else { continue };
+            let cost = self.member_cost(view, &prepared[view][*person], &joints)?;
+            if cost > self.params.max_relative_error {
+                return None;
+            }
+            total += cost;
+        }
+        let count = members.iter().flatten().count();
+        Some(Hypothesis {
+            cost: total / count as f64,
+            members,
+            joints,
+        })
+    }
+
+    /// Adds, one view at a time, the unused person that fits the hypothesis best.
+    fn grow(
+        &self,
+        prepared: &[Vec<Prepared>],
+        seed: &Hypothesis,
+        used: &[Vec<bool>],
+    ) -> Hypothesis {
+        let mut current = seed.clone();
+        loop {
+            let mut best: Option<(f64, usize, usize)> = None;
+            let centre = mean_point(&current.joints);
+            for (view, persons) in prepared.iter().enumerate() {
+                if current.members[view].is_some() {
+                    continue;
+                }
+                let expected = centre.and_then(|c| self.cameras[view].project_undistorted(&c).ok());
+                for (person, candidate) in persons.iter().enumerate() {
+                    let near = match (expected, candidate.centroid) {
+                        (Some(e), Some((c, _))) => (e - c).norm() <= CENTROID_GATE * candidate.size,
+                        _ => false,
+                    };
+                    if used[view][person] || !near {
+                        continue;
+                    }
+                    let Some(cost) = self.member_cost(view, candidate, &current.joints) else {
+                        continue;
+                    };
+                    if cost <= self.params.max_relative_error
+                        && best.is_none_or(|(best_cost, _, _)| cost < best_cost)
+                    {
+                        best = Some((cost, view, person));
+                    }
+                }
+            }
+            let Some((_, view, person)) = best else {
+                return current;
+            };
+            let mut members = current.members.clone();
+            members[view] = Some(person);
+            match self.hypothesis(prepared, members) {
+                Some(next) => current = next,
+                None => return current,
+            }
+        }
+    }
+
+    /// Per joint, the intersection of the members' rays, leaving out (one at a
+    /// time, while three or more remain) the ray whose person the point
+    /// reprojects farthest from, when that is beyond the threshold: one view's
+    /// wrong keypoint does not drag the others' point.
+    fn triangulate(
+        &self,
+        prepared: &[Vec<Prepared>],
+        members: &[Option<usize>],
+    ) -> Vec<Option<Vector3<f64>>> {
+        let joints = prepared
+            .iter()
+            .flatten()
+            .map(|p| p.rays.len())
+            .next()
+            .unwrap_or(0);
+        let mut observed: Vec<(usize, &Prepared)> = Vec::with_capacity(members.len());
+        let mut rays = Vec::with_capacity(members.len());
+        (0..joints)
+            .map(|joint| {
+                observed.clear();
+                for (view, member) in members.iter().enumerate() {
+                    if let Some(person) = member.map(|p| &prepared[view][p]) {
+                        if person.rays[joint].is_some() {
+                            observed.push((view, person));
+                        }
+                    }
+                }
+                loop {
+                    rays.clear();
+                    rays.extend(observed.iter().filter_map(|(_, p)| p.rays[joint]));
+                    let point = intersect_rays(&rays)?;
+                    if observed.len() < 3 {
+                        return Some(point);
+                    }
+                    let (worst, error) = observed
+                        .iter()
+                        .enumerate()
+                        .map(|(i, (view, person))| {
+                            (i, self.joint_error(*view, person, joint, &point))
+                        })
+                        .max_by(|a, b| a.1.total_cmp(&b.1))?;
+                    if error <= self.params.max_relative_error {
+                        return Some(point);
+                    }
+                    observed.swap_remove(worst);
+                }
+            })
+            .collect()
+    }
+
+    /// The hypothesis' joints that every member that saw them agrees with (within
+    /// twice the threshold): the rough 3D others may rely on, without the points
+    /// that two disagreeing rays put metres away.
+    fn consistent_joints(
+        &self,
+        prepared: &[Vec<Prepared>],
+        hypothesis: &Hypothesis,
+    ) -> Vec<Option<Vector3<f64>>> {
+        let limit = CONSISTENT_FACTOR * self.params.max_relative_error;
+        hypothesis
+            .joints
+            .iter()
+            .enumerate()
+            .map(|(joint, point)| {
+                let point = point.as_ref()?;
+                let agreed = hypothesis.members.iter().enumerate().all(|(view, member)| {
+                    member.is_none_or(|p| {
+                        let person = &prepared[view][p];
+                        person.undistorted[joint].is_none()
+                            || self.joint_error(view, person, joint, point) <= limit
+                    })
+                });
+                agreed.then_some(*point)
+            })
+            .collect()
+    }
+
+    /// A joint's reprojection error in a person's view, relative to its size.
+    fn joint_error(
+        &self,
+        view: usize,
+        person: &Prepared,
+        joint: usize,
+        point: &Vector3<f64>,
+    ) -> f64 {
+        match (
+            person.undistorted[joint],
+            self.cameras[view].project_undistorted(point),
+        ) {
+            (Some(observed), Ok(pixel)) => (pixel - observed).norm() / person.size,
+            _ => BEHIND_CAMERA_ERROR,
+        }
+    }
+
+    /// The cost of a person as a member of 3D joints: its joint errors'
+    /// [`MEMBER_QUANTILE`] (their median when that is far off), relative to its
+    /// size; `None` when they share too few joints.
+    fn member_cost(
+        &self,
+        view: usize,
+        person: &Prepared,
+        joints: &[Option<Vector3<f64>>],
+    ) -> Option<f64> {
+        let camera = &self.cameras[view];
+        let mut errors: Vec<f64> = Vec::with_capacity(joints.len());
+        for (point, observed) in joints.iter().zip(&person.undistorted) {
+            let (Some(point), Some(observed)) = (point, observed) else {
+                continue;
+            };
+            match camera.project_undistorted(point) {
+                Ok(pixel) => errors.push((pixel - observed).norm() / person.size),
+                Err(_) => errors.push(BEHIND_CAMERA_ERROR),
+            }
+        }
+        if errors.len() < self.params.min_common_joints {
+            return None;
+        }
+        let cost = lower_quantile(&mut errors, MEMBER_QUANTILE);
+        let median = lower_quantile(&mut errors, 0.5);
+        Some(if median > MEDIAN_FACTOR * self.params.max_relative_error {
+            median
+        } else {
+            cost
+        })
+    }
+}
+
+fn takes_used(hypothesis: &Hypothesis, used: &[Vec<bool>]) -> bool {
+    hypothesis
+        .members
+        .iter()
+        .enumerate()
+        .any(|(view, member)| member.is_some_and(|p| used[view][p]))
+}
+
+/// Whether every person of `seed` is in `hypothesis`.
+fn contains_members(hypothesis: &Hypothesis, seed: &Hypothesis) -> bool {
+    seed.members
+        .iter()
+        .zip(&hypothesis.members)
+        .all(|(s, h)| s.is_none() || s == h)
+}
+
+fn unmatched_persons(
+    prepared: &[Vec<Prepared>],
+    used: &[Vec<bool>],
+    min_common_joints: usize,
+) -> Vec<(usize, usize, Unmatched)> {
+    let mut unmatched = Vec::new();
+    for (view, persons) in prepared.iter().enumerate() {
+        for (person, p) in persons.iter().enumerate() {
+            if used[view][person] {
+                continue;
+            }
+            let why = if p.valid < min_common_joints {
+                Unmatched::TooFewKeypoints
+            } else {
+                Unmatched::NoMatch
+            };
+            unmatched.push((view, person, why));
+        }
+    }
+    unmatched
+}
+
+/// The `q` quantile (0…1, nearest rank below) of a non-empty list.
+fn lower_quantile(values: &mut [f64], q: f64) -> f64 {
+    let rank = ((values.len() - 1) as f64 * q).floor() as usize;
+    let (_, value, _) = values.select_nth_unstable_by(rank, f64::total_cmp);
+    *value
+}
+
+/// The median of a non-empty list (mean of the middle two for even lengths).
+fn median(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    if n % 2 == 1 {
+        values[n / 2]
+    } else {
+        0.5 * (values[n / 2 - 1] + values[n / 2])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rigfit::testing::ring;
+
+    /// 12 joints of a standing person whose feet are at `(x, y, 0)`, mm.
+    fn body(x: f64, y: f64, lean: f64) -> Vec<Vector3<f64>> {
+        let template = [
+            [0.0, 0.0, 1650.0],
+            [-180.0, 0.0, 1420.0],
+            [180.0, 0.0, 1420.0],
+            [-220.0, 40.0, 1120.0],
+            [220.0, -40.0, 1120.0],
+            [-240.0, 90.0, 850.0],
+            [240.0, -60.0, 860.0],
+            [-110.0, 0.0, 950.0],
+            [110.0, 0.0, 950.0],
+            [-120.0, 60.0, 500.0],
+            [120.0, -30.0, 500.0],
+            [-120.0, 0.0, 80.0],
+        ];
+        template
+            .iter()
+            .map(|[a, b, z]| Vector3::new(x + a + lean * z / 1000.0, y + b, *z))
+            .collect()
+    }
+
+    fn observe(camera: &Camera, points: &[Vector3<f64>]) -> Vec<Option<[f64; 2]>> {
+        points
+            .iter()
+            .map(|p| {
+                camera
+                    .project(p)
+                    .ok()
+                    .filter(|px| camera.contains_pixel(px))
+                    .map(|px| [px.x, px.y])
+            })
+            .collect()
+    }
+
+    /// Every camera's view of the bodies, each view's persons in a rotated order;
+    /// returns the views and, per view, the body of each listed person.
+    fn scene(
+        cameras: &[Camera],
+        bodies: &[Vec<Vector3<f64>>],
+    ) -> (Vec<Vec<Vec<Option<[f64; 2]>>>>, Vec<Vec<usize>>) {
+        let mut views = Vec::new();
+        let mut owners = Vec::new();
+        for (v, camera) in cameras.iter().enumerate() {
+            let order: Vec<usize> = (0..bodies.len()).map(|i| (i + v) % bodies.len()).collect();
+            views.push(order.iter().map(|&b| observe(camera, &bodies[b])).collect());
+            owners.push(order);
+        }
+        (views, owners)
+    }
+
+    /// The body each group stands for, checking that every member is that body.
+    fn group_bodies(association: &FrameAssociation, owners: &[Vec<usize>]) -> Vec<usize> {
+        association
+            .groups
+            .iter()
+            .map(|group| {
+                let bodies: Vec<usize> = group
+                    .members
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(v, m)| m.map(|p| owners[v][p]))
+                    .collect();
+                assert!(
+                    bodies.windows(2).all(|w| w[0] == w[1]),
+                    "mixed group {bodies:?}"
+                );
+                bodies[0]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn five_people_side_by_side_are_each_found_in_every_view() {
+        let cameras = ring(4);
+        let bodies: Vec<_> = (0..5)
+            .map(|i| body(-1200.0 + 600.0 * i as f64, 100.0 * (i % 2) as f64, 0.0))
+            .collect();
+        let (views, owners) = scene(&cameras, &bodies);
+        let association = Associator::new(&cameras, AssociationParams::default()).associate(&views);
+        let mut found = group_bodies(&association, &owners);
+        found.sort();
+        assert_eq!(found, vec![0, 1, 2, 3, 4]);
+        assert!(association.groups.iter().all(|g| g.view_count() == 4));
+        assert!(association.unmatched.is_empty());
+        // The rough 3D is the truth (exact projections, no noise).
+        for group in &association.groups {
+            let body = owners[0][group.members[0].unwrap()];
+            for (joint, truth) in group.joints.iter().zip(&bodies[body]) {
+                assert!((joint.unwrap() - truth).norm() < 1e-6);
+            }
+        }
+    }
+
+    #[test]
+    fn people_a_shoulder_width_apart_are_not_mixed() {
+        let cameras = ring(4);
+        let bodies = vec![body(0.0, -200.0, 0.0), body(150.0, 200.0, 100.0)];
+        let (views, owners) = scene(&cameras, &bodies);
+        let association = Associator::new(&cameras, AssociationParams::default()).associate(&views);
+        let mut found = group_bodies(&association, &owners);
+        found.sort();
+        assert_eq!(found, vec![0, 1]);
+    }
+
+    #[test]
+    fn a_person_seen_by_one_view_makes_no_group_and_a_hidden_view_is_tolerated() {
+        let cameras = ring(4);
+        let bodies = vec![body(-500.0, 0.0, 0.0), body(500.0, 0.0, 0.0)];
+        let (mut views, owners) = scene(&cameras, &bodies);
+        // cam02 looks along +x: body 0 stands in front of body 1 and hides it.
+        let hidden = owners[2].iter().position(|&b| b == 1).unwrap();
+        views[2].remove(hidden);
+        // A bystander near the rig's edge, in view 0 only.
+        let bystander = observe(&cameras[0], &body(2600.0, 300.0, 0.0));
+        assert!(bystander.iter().flatten().count() > 6);
+        views[0].push(bystander);
+        let association = Associator::new(&cameras, AssociationParams::default()).associate(&views);
+        let counts: Vec<usize> = association.groups.iter().map(Group::view_count).collect();
+        assert_eq!(counts, vec![4, 3]);
+        assert_eq!(association.unmatched, vec![(0, 2, Unmatched::NoMatch)]);
+    }
+
+    #[test]
+    fn a_pair_that_further_views_should_see_and_do_not_is_not_believed() {
+        let cameras = ring(4);
+        let bodies = vec![body(-500.0, 0.0, 0.0), body(500.0, 0.0, 0.0)];
+        let (mut views, owners) = scene(&cameras, &bodies);
+        // Body 1 only in cam00 and cam01: cam03 sees it unhidden, and has nobody there.
+        for v in 2..4 {
+            let p = owners[v].iter().position(|&b| b == 1).unwrap();
+            views[v].remove(p);
+        }
+        let association = Associator::new(&cameras, AssociationParams::default()).associate(&views);
+        let counts: Vec<usize> = association.groups.iter().map(Group::view_count).collect();
+        assert_eq!(counts, vec![4]);
+        let mut unmatched: Vec<usize> = association.unmatched.iter().map(|u| u.0).collect();
+        unmatched.sort();
+        assert_eq!(unmatched, vec![0, 1]);
+    }
+
+    #[test]
+    fn noise_within_the_threshold_keeps_the_groups_and_a_duplicate_is_left_over() {
+        let cameras = ring(4);
+        let bodies: Vec<_> = (0..3)
+            .map(|i| body(-900.0 + 900.0 * i as f64, 0.0, 0.0))
+            .collect();
+        let (mut views, owners) = scene(&cameras, &bodies);
+        let mut state = 11u64;
+        for person in views.iter_mut().flatten() {
+            for point in person.iter_mut().flatten() {
+                for x in point.iter_mut() {
+                    state = state.wrapping_mul(6364136223846793005).wrapping_add(1);
+                    *x += ((state >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 8.0;
+                }
+            }
+        }
+        // Two keypoints only: too few to match.
+        views[1].push(
+            vec![Some([10.0, 10.0]), Some([20.0, 30.0])]
+                .into_iter()
+                .chain(std::iter::repeat_n(None, 10))
+                .collect(),
+        );
+        let duplicate = views[2][0].clone();
+        views[2].push(duplicate);
+        let association = Associator::new(&cameras, AssociationParams::default()).associate(&views);
+        let mut found = group_bodies(&association, &owners);
+        found.sort();
+        assert_eq!(found, vec![0, 1, 2]);
+        assert!(association.groups.iter().all(|g| g.view_count() == 4));
+        let mut unmatched = association.unmatched.clone();
+        unmatched.sort_by_key(|(v, p, _)| (*v, *p));
+        assert_eq!(unmatched[0], (1, 3, Unmatched::TooFewKeypoints));
+        assert_eq!(unmatched.len(), 2);
+        let (view, person, why) = unmatched[1];
+        assert_eq!((view, why), (2, Unmatched::NoMatch));
+        assert!(person == 0 || person == 3, "one of the two copies is left");
+    }
+
+    #[test]
+    fn empty_views_give_an_empty_answer() {
+        let cameras = ring(3);
+        let views = vec![Vec::new(); 3];
+        let association = Associator::new(&cameras, AssociationParams::default()).associate(&views);
+        assert_eq!(association, FrameAssociation::default());
+    }
+}

@@ -1,0 +1,406 @@
+//! Several people in one `/v1/triangulate` request (views with `persons`):
+//! validation, then per frame the association of the views' 2D persons
+//! (`associate::Associator`), identities over the frames (`associate::Tracker`),
+//! and each person's own 3D solve over the frames it was found in
+//! (`Pipeline::solve_clip`: the same methods, temporal prior and compiler
+//! windows as a single-person request, per person).
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use rayon::prelude::*;
+
+use super::clip::{
+    camera_slot, missing_view, person_observations, request_rig, score_threshold, solver_3d,
+    validate_frame_count, Clip, PersonParts, MAX_KEYPOINTS,
+};
+use super::error::PipelineError;
+use super::solve::mm_per_unit;
+use super::{Pipeline, StageTimes};
+use crate::associate::{
+    AssociationParams, Associator, Tracker, TrackerParams, Unmatched, DEFAULT_MIN_COMMON_JOINTS,
+};
+use crate::camera::{Camera, CameraSpec};
+use crate::schema::{
+    PersonOutput, PersonsFrameOutput, TrackOutput, TriangulateOptions, TriangulateRequest,
+    UnmatchedOutput, UnmatchedReason, ViewInput,
+};
+use crate::triangulate::mle::{Solver3d, ViewKeypoints};
+
+/// Most 2D persons one view of one frame may list.
+pub const MAX_PERSONS_PER_VIEW: usize = 16;
+
+/// A validated multi-person request: per frame, camera and 2D person, keypoints
+/// and sigma as a single-person view has them.
+pub struct PersonsClip {
+    pub cameras: Vec<Camera>,
+    pub units: String,
+    pub joints: Vec<String>,
+    /// `[frame][camera in rig order][person]`.
+    pub frames: Vec<Vec<Vec<ViewKeypoints>>>,
+    /// `(frame, camera, person) → earlier person` for persons that repeat one.
+    duplicates: BTreeMap<(usize, usize, usize), usize>,
+    solver: Solver3d,
+}
+
+/// The answer of a multi-person request.
+pub struct SolvedPersons {
+    pub frames: Vec<PersonsFrameOutput>,
+    pub tracks: Vec<TrackOutput>,
+    pub stages: StageTimes,
+    /// The warnings of every person's solve, once each.
+    pub warnings: Vec<String>,
+}
+
+/// Checks a request whose views list `persons` (a view may instead give one
+/// person's `keypoints`) and returns its persons in camera order.
+pub fn validate_persons(
+    specs: Vec<CameraSpec>,
+    request: &TriangulateRequest,
+) -> Result<PersonsClip, PipelineError> {
+    let (cameras, units) = request_rig(&specs, request)?;
+    validate_person_sizes(request)?;
+    let threshold = score_threshold(&request.options)?;
+    let joints = request.joints.len();
+    let mut frames = Vec::with_capacity(request.frames.len());
+    let mut duplicates = BTreeMap::new();
+    for (f, frame) in request.frames.iter().enumerate() {
+        let mut by_camera: Vec<Option<Vec<ViewKeypoints>>> = vec![None; cameras.len()];
+        for (v, view) in frame.views.iter().enumerate() {
+            let path = format!("frames[{f}].views[{v}]");
+            let index = camera_slot(
+                &cameras,
+                &by_camera,
+                &view.camera,
+                &format!("{path}.camera"),
+            )?;
+            let persons = view_persons(view, joints, &path, threshold)?;
+            for (p, q) in repeated_persons(&persons) {
+                duplicates.insert((f, index, p), q);
+            }
+            by_camera[index] = Some(persons);
+        }
+        frames.push(
+            by_camera
+                .into_iter()
+                .map(Option::unwrap_or_default)
+                .collect(),
+        );
+    }
+    Ok(PersonsClip {
+        cameras,
+        units,
+        joints: request.joints.clone(),
+        frames,
+        duplicates,
+        solver: solver_3d(request.options.solver),
+    })
+}
+
+fn validate_person_sizes(request: &TriangulateRequest) -> Result<(), PipelineError> {
+    validate_frame_count(request)?;
+    let mut persons = 0;
+    for (f, frame) in request.frames.iter().enumerate() {
+        for (v, view) in frame.views.iter().enumerate() {
+            let count = view.persons.as_ref().map_or(1, Vec::len);
+            if count > MAX_PERSONS_PER_VIEW {
+                return Err(PipelineError::too_large_at(
+                    format!("frames[{f}].views[{v}].persons"),
+                    format!("{count} persons; at most {MAX_PERSONS_PER_VIEW} per view"),
+                ));
+            }
+            persons += count;
+        }
+    }
+    let keypoints = persons * request.joints.len();
+    if keypoints > MAX_KEYPOINTS {
+        return Err(PipelineError::too_large(format!(
+            "{keypoints} keypoints (persons × joints over all frames and views); at most {MAX_KEYPOINTS} per request"
+        )));
+    }
+    Ok(())
+}
+
+/// The 2D persons of one view: its `persons`, or its `keypoints` as one person.
+fn view_persons(
+    view: &ViewInput,
+    joints: usize,
+    path: &str,
+    threshold: f64,
+) -> Result<Vec<ViewKeypoints>, PipelineError> {
+    match (&view.keypoints, &view.persons) {
+        (Some(_), Some(_)) => Err(PipelineError::invalid(
+            format!("{path}.persons"),
+            "give `keypoints` (one person) or `persons`, not both",
+        )),
+        (None, None) => Err(PipelineError::invalid(
+            format!("{path}.persons"),
+            "missing: give `persons` (or one person's `keypoints`)",
+        )),
+        (Some(keypoints), None) => {
+            let person = PersonParts {
+                keypoints,
+                sigma: view.sigma.as_deref(),
+                scores: view.scores.as_deref(),
+            };
+            Ok(vec![person_observations(&person, joints, path, threshold)?])
+        }
+        (None, Some(persons)) => {
+            if view.sigma.is_some() || view.scores.is_some() {
+                return Err(PipelineError::invalid(
+                    format!("{path}.sigma"),
+                    "with `persons`, give `sigma` and `scores` inside each person",
+                ));
+            }
+            persons
+                .iter()
+                .enumerate()
+                .map(|(p, person)| {
+                    let parts = PersonParts {
+                        keypoints: &person.keypoints,
+                        sigma: person.sigma.as_deref(),
+                        scores: person.scores.as_deref(),
+                    };
+                    person_observations(&parts, joints, &format!("{path}.persons[{p}]"), threshold)
+                })
+                .collect()
+        }
+    }
+}
+
+/// `(person, earlier person)` for every person whose keypoints repeat an
+/// earlier one's exactly (and that has any).
+fn repeated_persons(persons: &[ViewKeypoints]) -> Vec<(usize, usize)> {
+    let mut repeated = Vec::new();
+    for (p, person) in persons.iter().enumerate() {
+        if person.keypoints.iter().all(Option::is_none) {
+            continue;
+        }
+        if let Some(q) = (0..p).find(|&q| persons[q].keypoints == person.keypoints) {
+            repeated.push((p, q));
+        }
+    }
+    repeated
+}
+
+/// One person found in one frame: its id and the 2D person of each camera.
+struct Found {
+    id: u32,
+    members: Vec<Option<usize>>,
+}
+
+/// The association and identities of every frame.
+struct Associated {
+    found: Vec<Vec<Found>>,
+    unmatched: Vec<Vec<UnmatchedOutput>>,
+}
+
+impl PersonsClip {
+    /// Associates every frame (in parallel) and tracks the persons over them.
+    fn associate(&self) -> Associated {
+        let params = AssociationParams {
+            min_common_joints: DEFAULT_MIN_COMMON_JOINTS.min(self.joints.len()),
+            ..AssociationParams::default()
+        };
+        let associator = Associator::new(&self.cameras, params);
+        let associations: Vec<_> = self
+            .frames
+            .par_iter()
+            .enumerate()
+            .map(|(f, frame)| {
+                let views: Vec<Vec<Vec<Option<[f64; 2]>>>> = frame
+                    .iter()
+                    .enumerate()
+                    .map(|(v, persons)| {
+                        persons
+                            .iter()
+                            .enumerate()
+                            .map(|(p, person)| {
+                                if self.duplicates.contains_key(&(f, v, p)) {
+                                    vec![None; person.keypoints.len()]
+                                } else {
+                                    person.keypoints.clone()
+                                }
+                            })
+                            .collect()
+                    })
+                    .collect();
+                associator.associate(&views)
+            })
+            .collect();
+        let mut tracker = Tracker::new(TrackerParams::for_unit(mm_per_unit(&self.units)));
+        let mut found = Vec::with_capacity(associations.len());
+        let mut unmatched = Vec::with_capacity(associations.len());
+        for (f, association) in associations.into_iter().enumerate() {
+            let rough: Vec<_> = association
+                .groups
+                .iter()
+                .map(|g| g.joints.clone())
+                .collect();
+            let ids = tracker.assign(f, &rough);
+            found.push(
+                ids.into_iter()
+                    .zip(association.groups)
+                    .map(|(id, group)| Found {
+                        id,
+                        members: group.members,
+                    })
+                    .collect(),
+            );
+            unmatched.push(
+                association
+                    .unmatched
+                    .into_iter()
+                    .map(|(v, p, why)| self.unmatched_output(f, v, p, why))
+                    .collect(),
+            );
+        }
+        Associated { found, unmatched }
+    }
+
+    fn unmatched_output(
+        &self,
+        frame: usize,
+        view: usize,
+        person: usize,
+        why: Unmatched,
+    ) -> UnmatchedOutput {
+        let duplicate_of = self.duplicates.get(&(frame, view, person)).copied();
+        let reason = match (duplicate_of, why) {
+            (Some(_), _) => UnmatchedReason::Duplicate,
+            (None, Unmatched::TooFewKeypoints) => UnmatchedReason::TooFewKeypoints,
+            (None, Unmatched::NoMatch) => UnmatchedReason::NoMatch,
+        };
+        UnmatchedOutput {
+            camera: self.cameras[view].name().to_string(),
+            person,
+            reason,
+            duplicate_of,
+        }
+    }
+
+    /// The single-person clip of one id over `first..=last`: the 2D person it
+    /// took in each camera where it was found, nothing elsewhere.
+    fn person_clip(
+        &self,
+        first: usize,
+        members_by_frame: &BTreeMap<usize, &[Option<usize>]>,
+        last: usize,
+    ) -> Clip {
+        let joints = self.joints.len();
+        let frames = (first..=last)
+            .map(|f| {
+                let members = members_by_frame.get(&f);
+                (0..self.cameras.len())
+                    .map(|v| {
+                        members
+                            .and_then(|m| m[v])
+                            .map_or_else(|| missing_view(joints), |p| self.frames[f][v][p].clone())
+                    })
+                    .collect()
+            })
+            .collect();
+        Clip {
+            cameras: self.cameras.clone(),
+            units: self.units.clone(),
+            joints: self.joints.clone(),
+            frames,
+            solver: self.solver,
+            image_density: None,
+        }
+    }
+}
+
+impl Pipeline {
+    /// Associates, tracks and solves every person of a multi-person clip.
+    pub async fn solve_persons(
+        &self,
+        clip: PersonsClip,
+        options: &TriangulateOptions,
+    ) -> Result<(PersonsClip, SolvedPersons), PipelineError> {
+        let started = Instant::now();
+        let (clip, associated) = tokio::task::spawn_blocking(move || {
+            let associated = clip.associate();
+            (clip, associated)
+        })
+        .await
+        .map_err(|e| PipelineError::internal(format!("association task failed: {e}")))?;
+        let mut stages = StageTimes::default();
+        stages.push("association", started.elapsed());
+
+        let mut by_id: BTreeMap<u32, BTreeMap<usize, &[Option<usize>]>> = BTreeMap::new();
+        for (f, found) in associated.found.iter().enumerate() {
+            for person in found {
+                by_id
+                    .entry(person.id)
+                    .or_default()
+                    .insert(f, &person.members);
+            }
+        }
+        let mut frames: Vec<PersonsFrameOutput> = associated
+            .unmatched
+            .iter()
+            .map(|unmatched| PersonsFrameOutput {
+                persons: Vec::new(),
+                unmatched: unmatched.clone(),
+            })
+            .collect();
+        let mut tracks = Vec::with_capacity(by_id.len());
+        let mut warnings: Vec<String> = Vec::new();
+        for (id, members_by_frame) in &by_id {
+            let (Some(&first), Some(&last)) = (
+                members_by_frame.keys().next(),
+                members_by_frame.keys().next_back(),
+            ) else {
+                continue;
+            };
+            let person_clip = clip.person_clip(first, members_by_frame, last);
+            let (_, solved) = self.solve_clip(person_clip, options).await?;
+            stages.add(&solved.stages);
+            for warning in solved.warnings {
+                if !warnings.contains(&warning) {
+                    warnings.push(warning);
+                }
+            }
+            for (offset, pose) in solved.frames.into_iter().enumerate() {
+                let f = first + offset;
+                let Some(members) = members_by_frame.get(&f) else {
+                    continue;
+                };
+                frames[f].persons.push(PersonOutput {
+                    id: *id,
+                    pose,
+                    views_2d: clip.views_2d(members),
+                });
+            }
+            tracks.push(TrackOutput {
+                id: *id,
+                first_frame: first,
+                last_frame: last,
+                frames: members_by_frame.len(),
+                temporal_prior: solved.temporal_prior,
+                sigma_scale: solved.sigma_scale,
+            });
+        }
+        drop(by_id);
+        Ok((
+            clip,
+            SolvedPersons {
+                frames,
+                tracks,
+                stages,
+                warnings,
+            },
+        ))
+    }
+}
+
+impl PersonsClip {
+    fn views_2d(&self, members: &[Option<usize>]) -> BTreeMap<String, usize> {
+        members
+            .iter()
+            .enumerate()
+            .filter_map(|(v, m)| m.map(|p| (self.cameras[v].name().to_string(), p)))
+            .collect()
+    }
+}
