@@ -272,7 +272,20 @@ impl<'a> Associator<'a> {
             .collect();
         let mut used: Vec<Vec<bool>> = prepared.iter().map(|p| vec![false; p.len()]).collect();
         let mut seeds = self.seeds(&prepared);
-        seeds.sort_by(|a, b| a.cost.total_cmp(&b.cost));
+        // Most views a seed can grow to first, then least cost: once a
+        // hypothesis with V views is grown, seeds that cannot reach V need not be.
+        let mut bounds: Vec<usize> = seeds
+            .iter()
+            .map(|h| self.view_bound(&prepared, h))
+            .collect();
+        let mut order: Vec<usize> = (0..seeds.len()).collect();
+        order.sort_by(|&a, &b| {
+            bounds[b]
+                .cmp(&bounds[a])
+                .then(seeds[a].cost.total_cmp(&seeds[b].cost))
+        });
+        seeds = order.iter().map(|&i| seeds[i].clone()).collect();
+        bounds = order.iter().map(|&i| bounds[i]).collect();
         // Grown lazily: a seed whose two persons are both in a hypothesis already
         // grown this round would grow into it again, so it waits.
         let mut grown: Vec<Option<Hypothesis>> = vec![None; seeds.len()];
@@ -280,7 +293,11 @@ impl<'a> Associator<'a> {
         let mut groups: Vec<Group> = Vec::new();
         loop {
             let mut candidates: Vec<usize> = Vec::new();
+            let mut most_views = 0;
             for i in 0..seeds.len() {
+                if bounds[i] < most_views {
+                    break;
+                }
                 if rejected[i] || takes_used(&seeds[i], &used) {
                     continue;
                 }
@@ -297,6 +314,7 @@ impl<'a> Associator<'a> {
                     }
                     grown[i] = Some(self.grow(&prepared, &seeds[i], &used));
                 }
+                most_views = most_views.max(grown[i].as_ref().map_or(0, Hypothesis::views));
                 candidates.push(i);
             }
             let mut best: Option<usize> = None;
@@ -413,6 +431,35 @@ impl<'a> Associator<'a> {
         seeds
     }
 
+    /// Most views a seed can grow to: its own, plus every further view with a
+    /// person whose keypoint mean is near where the seed's 3D mean projects.
+    fn view_bound(&self, prepared: &[Vec<Prepared>], seed: &Hypothesis) -> usize {
+        let Some(centre) = mean_point(&seed.joints) else {
+            return seed.views();
+        };
+        let reachable = prepared
+            .iter()
+            .enumerate()
+            .filter(|(view, persons)| {
+                seed.members[*view].is_none()
+                    && persons
+                        .iter()
+                        .any(|p| self.centroid_near(*view, &centre, p))
+            })
+            .count();
+        seed.views() + reachable
+    }
+
+    /// Whether a person's keypoint mean is near the projection of a 3D mean.
+    fn centroid_near(&self, view: usize, centre: &Vector3<f64>, person: &Prepared) -> bool {
+        let Some((mean, _)) = person.centroid else {
+            return false;
+        };
+        self.cameras[view]
+            .project_undistorted(centre)
+            .is_ok_and(|pixel| (pixel - mean).norm() <= CENTROID_GATE * person.size)
+    }
+
     /// A cheap first test of a pair: the rays through the two persons' keypoint
     /// means nearly meet (they would for one person, up to its pose).
     fn centroids_agree(&self, (va, a): (usize, &Prepared), (vb, b): (usize, &Prepared)) -> bool {
@@ -465,18 +512,15 @@ impl<'a> Associator<'a> {
         let mut current = seed.clone();
         loop {
             let mut best: Option<(f64, usize, usize)> = None;
-            let centre = mean_point(&current.joints);
+            let Some(centre) = mean_point(&current.joints) else {
+                return current;
+            };
             for (view, persons) in prepared.iter().enumerate() {
                 if current.members[view].is_some() {
                     continue;
                 }
-                let expected = centre.and_then(|c| self.cameras[view].project_undistorted(&c).ok());
                 for (person, candidate) in persons.iter().enumerate() {
-                    let near = match (expected, candidate.centroid) {
-                        (Some(e), Some((c, _))) => (e - c).norm() <= CENTROID_GATE * candidate.size,
-                        _ => false,
-                    };
-                    if used[view][person] || !near {
+                    if used[view][person] || !self.centroid_near(view, &centre, candidate) {
                         continue;
                     }
                     let Some(cost) = self.member_cost(view, candidate, &current.joints) else {
