@@ -130,6 +130,20 @@ async fn bad_multi_person_input_is_refused_or_listed_as_unmatched() {
         "{body}"
     );
 
+    // More association work than one request may ask: 16 persons in each of 4
+    // views make 1,536 pairs a frame, 326 frames more than 500,000.
+    let mut views = two_person_views(&cameras, 0);
+    for view in views.iter_mut() {
+        let one = view["persons"][0].clone();
+        view["persons"] = Value::Array(vec![one; 16]);
+    }
+    let (status, body) = post(vec![json!({"views": views}); 326]).await;
+    assert_eq!(status, 413, "{body}");
+    assert!(
+        body["error"]["message"].as_str().unwrap().contains("pairs"),
+        "{body}"
+    );
+
     // View-level sigma beside `persons`.
     let mut views = two_person_views(&cameras, 0);
     views[2]["sigma"] = json!(vec![[2.0, 2.0]; 17]);

@@ -38,7 +38,9 @@ pub use images::{
     MAX_REQUEST_PIXELS, MAX_VIEW_IMAGES, SIZE_TOLERANCE,
 };
 pub use output::null_frames;
-pub use persons::{validate_persons, PersonsClip, SolvedPersons, MAX_PERSONS_PER_VIEW};
+pub use persons::{
+    validate_persons, PersonsClip, SolvedPersons, MAX_ASSOCIATION_PAIRS, MAX_PERSONS_PER_VIEW,
+};
 pub use poses::DEFAULT_KEYPOINT_SCORE;
 pub use rig::{clip_health, health_warnings, refine_clip, refine_clip_now, MAX_HEALTH_POINTS};
 pub use solve::{solve_without_compiler, Solved, DEFAULT_MAX_SIGMA_3D_MM, MAX_TEMPORAL_FRAMES};

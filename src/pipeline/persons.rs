@@ -29,6 +29,10 @@ use crate::triangulate::mle::{Solver3d, ViewKeypoints};
 
 /// Most 2D persons one view of one frame may list.
 pub const MAX_PERSONS_PER_VIEW: usize = 16;
+/// Most pairs of 2D persons in different views of the same frame, summed over
+/// a request's frames: the association's work grows with them (4 views × 5
+/// persons make 150 a frame; 16 views × 5, 3,000).
+pub const MAX_ASSOCIATION_PAIRS: usize = 500_000;
 
 /// A validated multi-person request: per frame, camera and 2D person, keypoints
 /// and sigma as a single-person view has them.
@@ -100,7 +104,9 @@ pub fn validate_persons(
 fn validate_person_sizes(request: &TriangulateRequest) -> Result<(), PipelineError> {
     validate_frame_count(request)?;
     let mut persons = 0;
+    let mut pairs = 0;
     for (f, frame) in request.frames.iter().enumerate() {
+        let (mut in_frame, mut squares) = (0, 0);
         for (v, view) in frame.views.iter().enumerate() {
             let count = view.persons.as_ref().map_or(1, Vec::len);
             if count > MAX_PERSONS_PER_VIEW {
@@ -109,8 +115,17 @@ fn validate_person_sizes(request: &TriangulateRequest) -> Result<(), PipelineErr
                     format!("{count} persons; at most {MAX_PERSONS_PER_VIEW} per view"),
                 ));
             }
-            persons += count;
+            in_frame += count;
+            squares += count * count;
         }
+        persons += in_frame;
+        pairs += (in_frame * in_frame - squares) / 2;
+    }
+    if pairs > MAX_ASSOCIATION_PAIRS {
+        return Err(PipelineError::too_large(format!(
+            "{pairs} pairs of 2D persons in different views to associate; at most \
+             {MAX_ASSOCIATION_PAIRS} per request (fewer frames, cameras or persons per request)"
+        )));
     }
     let keypoints = persons * request.joints.len();
     if keypoints > MAX_KEYPOINTS {
