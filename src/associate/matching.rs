@@ -56,8 +56,9 @@ impl Default for AssociationParams {
     }
 }
 
-/// One 3D person of a frame: the 2D person it took in each view (or none) and a
-/// rough 3D per joint (least-squares intersection of the members' rays).
+/// One 3D person of a frame (and, while the frame is associated, a hypothesis):
+/// the 2D person it took in each view (or none) and a rough 3D per joint
+/// (least-squares intersection of the members' rays).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Group {
     /// Per view, the index of the 2D person taken.
@@ -71,6 +72,11 @@ impl Group {
     /// How many views the group took a person from.
     pub fn view_count(&self) -> usize {
         self.members.iter().flatten().count()
+    }
+
+    /// Whether `self` should be accepted before `other`: more views, then less cost.
+    fn better_than(&self, other: &Group) -> bool {
+        (self.view_count(), -self.cost) > (other.view_count(), -other.cost)
     }
 }
 
@@ -196,14 +202,19 @@ fn mean_point(points: &[Option<Vector3<f64>>]) -> Option<Vector3<f64>> {
     (count > 0).then(|| points.iter().flatten().sum::<Vector3<f64>>() / count as f64)
 }
 
-/// Median distance between two persons' joints over the joints both have.
-pub fn median_distance(a: &[Option<Vector3<f64>>], b: &[Option<Vector3<f64>>]) -> Option<f64> {
+/// Median distance between two persons' joints over the joints both have, if
+/// they share at least `min_shared` (and one).
+pub fn median_distance(
+    a: &[Option<Vector3<f64>>],
+    b: &[Option<Vector3<f64>>],
+    min_shared: usize,
+) -> Option<f64> {
     let mut distances: Vec<f64> = a
         .iter()
         .zip(b)
         .filter_map(|(p, q)| Some((p.as_ref()? - q.as_ref()?).norm()))
         .collect();
-    if distances.is_empty() {
+    if distances.is_empty() || distances.len() < min_shared {
         return None;
     }
     Some(median(&mut distances))
@@ -237,25 +248,6 @@ pub struct Associator<'a> {
     params: AssociationParams,
 }
 
-/// A hypothesis while the frame is being associated.
-#[derive(Clone)]
-struct Hypothesis {
-    members: Vec<Option<usize>>,
-    joints: Vec<Option<Vector3<f64>>>,
-    cost: f64,
-}
-
-impl Hypothesis {
-    fn views(&self) -> usize {
-        self.members.iter().flatten().count()
-    }
-
-    /// Whether `self` should be accepted before `other`: more views, then less cost.
-    fn better_than(&self, other: &Hypothesis) -> bool {
-        (self.views(), -self.cost) > (other.views(), -other.cost)
-    }
-}
-
 impl<'a> Associator<'a> {
     pub fn new(cameras: &'a [Camera], params: AssociationParams) -> Self {
         Associator { cameras, params }
@@ -263,12 +255,17 @@ impl<'a> Associator<'a> {
 
     /// Groups the 2D persons of one frame (`views[camera][person][joint]`, raw
     /// pixels; one entry per camera) into 3D persons.
-    pub fn associate(&self, views: &[Vec<Vec<Option<[f64; 2]>>>]) -> FrameAssociation {
+    pub fn associate<P: AsRef<[Option<[f64; 2]>]>>(&self, views: &[Vec<P>]) -> FrameAssociation {
         let prepared: Vec<Vec<Prepared>> = self
             .cameras
             .iter()
             .zip(views)
-            .map(|(camera, persons)| persons.iter().map(|p| Prepared::new(camera, p)).collect())
+            .map(|(camera, persons)| {
+                persons
+                    .iter()
+                    .map(|p| Prepared::new(camera, p.as_ref()))
+                    .collect()
+            })
             .collect();
         let mut used: Vec<Vec<bool>> = prepared.iter().map(|p| vec![false; p.len()]).collect();
         let mut seeds = self.seeds(&prepared);
@@ -288,7 +285,7 @@ impl<'a> Associator<'a> {
         bounds = order.iter().map(|&i| bounds[i]).collect();
         // Grown lazily: a seed whose two persons are both in a hypothesis already
         // grown this round would grow into it again, so it waits.
-        let mut grown: Vec<Option<Hypothesis>> = vec![None; seeds.len()];
+        let mut grown: Vec<Option<Group>> = vec![None; seeds.len()];
         let mut rejected = vec![false; seeds.len()];
         let mut groups: Vec<Group> = Vec::new();
         loop {
@@ -314,7 +311,7 @@ impl<'a> Associator<'a> {
                     }
                     grown[i] = Some(self.grow(&prepared, &seeds[i], &used));
                 }
-                most_views = most_views.max(grown[i].as_ref().map_or(0, Hypothesis::views));
+                most_views = most_views.max(grown[i].as_ref().map_or(0, Group::view_count));
                 candidates.push(i);
             }
             let mut best: Option<usize> = None;
@@ -332,7 +329,7 @@ impl<'a> Associator<'a> {
             let Some(accepted) = grown[best].take() else {
                 break;
             };
-            if accepted.views() == 2 && !self.plausible_pair(&prepared, &accepted, &groups) {
+            if accepted.view_count() == 2 && !self.plausible_pair(&prepared, &accepted, &groups) {
                 rejected[best] = true;
                 continue;
             }
@@ -355,19 +352,15 @@ impl<'a> Associator<'a> {
     /// agree along their epipolar lines, so a pair must also not duplicate a
     /// person already found with more views, and every further camera it would
     /// be in view of must show some person where it would be (who may hide it).
-    fn plausible_pair(
-        &self,
-        prepared: &[Vec<Prepared>],
-        pair: &Hypothesis,
-        accepted: &[Group],
-    ) -> bool {
+    fn plausible_pair(&self, prepared: &[Vec<Prepared>], pair: &Group, accepted: &[Group]) -> bool {
         if prepared.len() < 3 {
             return true;
         }
         let joints = self.consistent_joints(prepared, pair);
         let size = box_diagonal(&joints);
         let duplicates = accepted.iter().any(|group| {
-            median_distance(&joints, &group.joints).is_some_and(|d| d < DUPLICATE_FRACTION * size)
+            median_distance(&joints, &group.joints, 1)
+                .is_some_and(|d| d < DUPLICATE_FRACTION * size)
         });
         if duplicates {
             return false;
@@ -403,7 +396,7 @@ impl<'a> Associator<'a> {
     }
 
     /// Every consistent pair of persons in two views, as a two-member hypothesis.
-    fn seeds(&self, prepared: &[Vec<Prepared>]) -> Vec<Hypothesis> {
+    fn seeds(&self, prepared: &[Vec<Prepared>]) -> Vec<Group> {
         let views = prepared.len();
         let mut seeds = Vec::new();
         for first in 0..views {
@@ -433,31 +426,26 @@ impl<'a> Associator<'a> {
 
     /// Most views a seed can grow to: its own, plus every further view with a
     /// person whose keypoint mean is near where the seed's 3D mean projects.
-    fn view_bound(&self, prepared: &[Vec<Prepared>], seed: &Hypothesis) -> usize {
+    fn view_bound(&self, prepared: &[Vec<Prepared>], seed: &Group) -> usize {
         let Some(centre) = mean_point(&seed.joints) else {
-            return seed.views();
+            return seed.view_count();
         };
         let reachable = prepared
             .iter()
             .enumerate()
             .filter(|(view, persons)| {
                 seed.members[*view].is_none()
-                    && persons
-                        .iter()
-                        .any(|p| self.centroid_near(*view, &centre, p))
+                    && self
+                        .expected_centre(*view, &centre)
+                        .is_some_and(|e| persons.iter().any(|p| centroid_near(&e, p)))
             })
             .count();
-        seed.views() + reachable
+        seed.view_count() + reachable
     }
 
-    /// Whether a person's keypoint mean is near the projection of a 3D mean.
-    fn centroid_near(&self, view: usize, centre: &Vector3<f64>, person: &Prepared) -> bool {
-        let Some((mean, _)) = person.centroid else {
-            return false;
-        };
-        self.cameras[view]
-            .project_undistorted(centre)
-            .is_ok_and(|pixel| (pixel - mean).norm() <= CENTROID_GATE * person.size)
+    /// Where a 3D mean projects in a view (undistorted pixels).
+    fn expected_centre(&self, view: usize, centre: &Vector3<f64>) -> Option<Vector2<f64>> {
+        self.cameras[view].project_undistorted(centre).ok()
     }
 
     /// A cheap first test of a pair: the rays through the two persons' keypoint
@@ -479,11 +467,7 @@ impl<'a> Associator<'a> {
     }
 
     /// The hypothesis of these members, if every member is consistent with it.
-    fn hypothesis(
-        &self,
-        prepared: &[Vec<Prepared>],
-        members: Vec<Option<usize>>,
-    ) -> Option<Hypothesis> {
+    fn hypothesis(&self, prepared: &[Vec<Prepared>], members: Vec<Option<usize>>) -> Option<Group> {
         let joints = self.triangulate(prepared, &members);
         let mut total = 0.0;
         for (view, member) in members.iter().enumerate() {
@@ -495,7 +479,7 @@ impl<'a> Associator<'a> {
             total += cost;
         }
         let count = members.iter().flatten().count();
-        Some(Hypothesis {
+        Some(Group {
             cost: total / count as f64,
             members,
             joints,
@@ -503,12 +487,7 @@ impl<'a> Associator<'a> {
     }
 
     /// Adds, one view at a time, the unused person that fits the hypothesis best.
-    fn grow(
-        &self,
-        prepared: &[Vec<Prepared>],
-        seed: &Hypothesis,
-        used: &[Vec<bool>],
-    ) -> Hypothesis {
+    fn grow(&self, prepared: &[Vec<Prepared>], seed: &Group, used: &[Vec<bool>]) -> Group {
         let mut current = seed.clone();
         loop {
             let mut best: Option<(f64, usize, usize)> = None;
@@ -519,8 +498,11 @@ impl<'a> Associator<'a> {
                 if current.members[view].is_some() {
                     continue;
                 }
+                let Some(expected) = self.expected_centre(view, &centre) else {
+                    continue;
+                };
                 for (person, candidate) in persons.iter().enumerate() {
-                    if used[view][person] || !self.centroid_near(view, &centre, candidate) {
+                    if used[view][person] || !centroid_near(&expected, candidate) {
                         continue;
                     }
                     let Some(cost) = self.member_cost(view, candidate, &current.joints) else {
@@ -601,7 +583,7 @@ impl<'a> Associator<'a> {
     fn consistent_joints(
         &self,
         prepared: &[Vec<Prepared>],
-        hypothesis: &Hypothesis,
+        hypothesis: &Group,
     ) -> Vec<Option<Vector3<f64>>> {
         let limit = CONSISTENT_FACTOR * self.params.max_relative_error;
         hypothesis
@@ -672,7 +654,14 @@ impl<'a> Associator<'a> {
     }
 }
 
-fn takes_used(hypothesis: &Hypothesis, used: &[Vec<bool>]) -> bool {
+/// Whether a person's keypoint mean is near where a 3D mean projects.
+fn centroid_near(expected: &Vector2<f64>, person: &Prepared) -> bool {
+    person
+        .centroid
+        .is_some_and(|(mean, _)| (expected - mean).norm() <= CENTROID_GATE * person.size)
+}
+
+fn takes_used(hypothesis: &Group, used: &[Vec<bool>]) -> bool {
     hypothesis
         .members
         .iter()
@@ -681,7 +670,7 @@ fn takes_used(hypothesis: &Hypothesis, used: &[Vec<bool>]) -> bool {
 }
 
 /// Whether every person of `seed` is in `hypothesis`.
-fn contains_members(hypothesis: &Hypothesis, seed: &Hypothesis) -> bool {
+fn contains_members(hypothesis: &Group, seed: &Group) -> bool {
     seed.members
         .iter()
         .zip(&hypothesis.members)
@@ -916,7 +905,7 @@ mod tests {
     #[test]
     fn empty_views_give_an_empty_answer() {
         let cameras = ring(3);
-        let views = vec![Vec::new(); 3];
+        let views: Vec<Vec<Vec<Option<[f64; 2]>>>> = vec![Vec::new(); 3];
         let association = Associator::new(&cameras, AssociationParams::default()).associate(&views);
         assert_eq!(association, FrameAssociation::default());
     }

@@ -7,6 +7,7 @@
 use nalgebra::Vector3;
 
 use super::assignment::{min_cost_assignment, CostMatrix};
+use super::matching::median_distance;
 
 /// Settings of the tracker, in rig units.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -116,7 +117,7 @@ impl Tracker {
                 let predicted = track.predicted(frame);
                 persons
                     .iter()
-                    .map(|person| median_distance(&predicted, person))
+                    .map(|person| median_distance(&predicted, person, MIN_SHARED_JOINTS))
                     .collect()
             })
             .collect();
@@ -164,7 +165,8 @@ impl Tracker {
         self.tracks.retain(|track| {
             let keep = taken[index]
                 || !seen.iter().any(|joints| {
-                    median_distance(&track.predicted(frame), joints).is_some_and(|d| d < shadow)
+                    median_distance(&track.predicted(frame), joints, MIN_SHARED_JOINTS)
+                        .is_some_and(|d| d < shadow)
                 });
             index += 1;
             keep
@@ -205,20 +207,6 @@ fn coordinate_median(displacements: &[Vector3<f64>]) -> Option<Vector3<f64>> {
         median[a] = axis[axis.len() / 2];
     }
     Some(median)
-}
-
-/// Median distance over the joints both have, if they share enough.
-fn median_distance(a: &[Option<Vector3<f64>>], b: &[Option<Vector3<f64>>]) -> Option<f64> {
-    let mut distances: Vec<f64> = a
-        .iter()
-        .zip(b)
-        .filter_map(|(p, q)| Some((p.as_ref()? - q.as_ref()?).norm()))
-        .collect();
-    if distances.len() < MIN_SHARED_JOINTS {
-        return None;
-    }
-    distances.sort_by(f64::total_cmp);
-    Some(distances[distances.len() / 2])
 }
 
 #[cfg(test)]

@@ -42,7 +42,8 @@ pub struct PersonsClip {
     pub joints: Vec<String>,
     /// `[frame][camera in rig order][person]`.
     pub frames: Vec<Vec<Vec<ViewKeypoints>>>,
-    /// `(frame, camera, person) → earlier person` for persons that repeat one.
+    /// `(frame, camera, person) → earlier person` for persons that repeat one
+    /// (their keypoints are cleared).
     duplicates: BTreeMap<(usize, usize, usize), usize>,
     solver: Solver3d,
 }
@@ -78,9 +79,12 @@ pub fn validate_persons(
                 &view.camera,
                 &format!("{path}.camera"),
             )?;
-            let persons = view_persons(view, joints, &path, threshold)?;
+            let mut persons = view_persons(view, joints, &path, threshold)?;
+            // A repeat is listed as such and never taken: the association sees
+            // no keypoints of it.
             for (p, q) in repeated_persons(&persons) {
                 duplicates.insert((f, index, p), q);
+                persons[p].keypoints.fill(None);
             }
             by_camera[index] = Some(persons);
         }
@@ -221,24 +225,10 @@ impl PersonsClip {
         let associations: Vec<_> = self
             .frames
             .par_iter()
-            .enumerate()
-            .map(|(f, frame)| {
-                let views: Vec<Vec<Vec<Option<[f64; 2]>>>> = frame
+            .map(|frame| {
+                let views: Vec<Vec<&[Option<[f64; 2]>]>> = frame
                     .iter()
-                    .enumerate()
-                    .map(|(v, persons)| {
-                        persons
-                            .iter()
-                            .enumerate()
-                            .map(|(p, person)| {
-                                if self.duplicates.contains_key(&(f, v, p)) {
-                                    vec![None; person.keypoints.len()]
-                                } else {
-                                    person.keypoints.clone()
-                                }
-                            })
-                            .collect()
-                    })
+                    .map(|persons| persons.iter().map(|p| p.keypoints.as_slice()).collect())
                     .collect();
                 associator.associate(&views)
             })
@@ -292,6 +282,14 @@ impl PersonsClip {
             reason,
             duplicate_of,
         }
+    }
+
+    fn views_2d(&self, members: &[Option<usize>]) -> BTreeMap<String, usize> {
+        members
+            .iter()
+            .enumerate()
+            .filter_map(|(v, m)| m.map(|p| (self.cameras[v].name().to_string(), p)))
+            .collect()
     }
 
     /// The single-person clip of one id over `first..=last`: the 2D person it
@@ -397,7 +395,6 @@ impl Pipeline {
                 sigma_scale: solved.sigma_scale,
             });
         }
-        drop(by_id);
         Ok((
             clip,
             SolvedPersons {
@@ -407,15 +404,5 @@ impl Pipeline {
                 warnings,
             },
         ))
-    }
-}
-
-impl PersonsClip {
-    fn views_2d(&self, members: &[Option<usize>]) -> BTreeMap<String, usize> {
-        members
-            .iter()
-            .enumerate()
-            .filter_map(|(v, m)| m.map(|p| (self.cameras[v].name().to_string(), p)))
-            .collect()
     }
 }
