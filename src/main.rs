@@ -17,7 +17,7 @@ use upose3d::estimator::MirrorCheck;
 use upose3d::eval::{plot, report, run_eval, BenchSet, EvalConfig, EvalMethod, EvalReport};
 use upose3d::export::TrcAxes;
 use upose3d::models::{ModelRegistry, RegistryOptions};
-use upose3d::pipeline::{Models, Pipeline};
+use upose3d::pipeline::{Models, Pipeline, MAX_PERSONS_PER_VIEW};
 use upose3d::runtime::{init_ort, locate_ort_library};
 use upose3d::schema::{Method, TriangulateOptions};
 use upose3d::take::{self, FrameReader, FrameSource};
@@ -237,6 +237,30 @@ struct RunArgs {
     /// Intra-op threads per ONNX Runtime session.
     #[arg(long, default_value_t = 2)]
     intra_threads: usize,
+    /// Most people per view (1: one person, today's output; more: every person is
+    /// associated across views and tracked, one TRC per person).
+    #[arg(long, default_value_t = 1)]
+    max_persons: usize,
+    /// `auto`: find each camera's frame offset from the 2D motion (the offsets that
+    /// make the views agree geometrically), report it with a confidence and apply it.
+    #[arg(long, value_enum, default_value_t = SyncMode::None, conflicts_with = "offsets")]
+    sync: SyncMode,
+    /// Frame offsets by hand, `cam01=0,cam02=3,...` (camera cam02's frame f + 3 is
+    /// the take's frame f); cameras not named keep 0.
+    #[arg(long, value_delimiter = ',')]
+    offsets: Vec<String>,
+    /// Largest offset `--sync auto` searches, frames either way.
+    #[arg(long, default_value_t = upose3d::sync::DEFAULT_MAX_OFFSET)]
+    max_offset: usize,
+}
+
+/// How `upose3d run` synchronizes the cameras.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum SyncMode {
+    /// The videos are frame-aligned (or `--offsets` says how they are not).
+    None,
+    /// Offsets found from the 2D keypoints.
+    Auto,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -293,11 +317,12 @@ async fn estimate_take_folder(
     pipeline: &Pipeline,
     models: &std::path::Path,
     max_frames: Option<usize>,
+    max_persons: usize,
     fps: Option<f64>,
     timing_s: &mut BTreeMap<String, f64>,
 ) -> anyhow::Result<(
     std::sync::Arc<upose3d::estimator::BlazePose>,
-    Vec<take::Frame2d>,
+    take::Take2d,
     f64,
 )> {
     let cameras = cameras_from_specs(specs)?;
@@ -337,9 +362,14 @@ async fn estimate_take_folder(
         .collect::<Result<Vec<_>, _>>()?;
     let two_d_started = Instant::now();
     let mirror = MirrorCheck::new(&cameras, &blazepose.joints);
-    let take_2d = take::estimate_take_2d(&blazepose, &mirror, &mut readers, max_frames, |done| {
-        progress(done, total, two_d_started.elapsed().as_secs_f64())
-    })
+    let take_2d = take::estimate_take_2d(
+        &blazepose,
+        &mirror,
+        &mut readers,
+        max_frames,
+        max_persons,
+        |done| progress(done, total, two_d_started.elapsed().as_secs_f64()),
+    )
     .await?;
     eprintln!();
     let relabelled: usize = take_2d.mirrored_views.iter().map(|(_, v)| v.len()).sum();
@@ -357,7 +387,7 @@ async fn estimate_take_folder(
         "estimate_2d".to_string(),
         two_d_started.elapsed().as_secs_f64(),
     );
-    Ok((blazepose, take_2d.frames, frame_rate))
+    Ok((blazepose, take_2d, frame_rate))
 }
 
 async fn run(args: RunArgs) -> anyhow::Result<()> {
@@ -379,16 +409,46 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         "load_models".to_string(),
         load_started.elapsed().as_secs_f64(),
     );
-    let (blazepose, frames_2d, frame_rate) = estimate_take_folder(
+    if !(1..=MAX_PERSONS_PER_VIEW).contains(&args.max_persons) {
+        bail!("--max-persons must be 1 to {MAX_PERSONS_PER_VIEW}");
+    }
+    let cameras = cameras_from_specs(&specs)?;
+    let manual_offsets = parse_offsets(&args.offsets, &cameras)?;
+    let (blazepose, take_2d, frame_rate) = estimate_take_folder(
         &args.input,
         &specs,
         &pipeline,
         &args.models,
         args.max_frames,
+        args.max_persons,
         args.fps,
         &mut timing_s,
     )
     .await?;
+    let sync_started = Instant::now();
+    let sync = match (args.sync, manual_offsets) {
+        (SyncMode::Auto, _) => Some(auto_offsets(&cameras, &take_2d, args.max_offset)?),
+        (SyncMode::None, Some(offsets)) => {
+            Some(upose3d::sync::SyncReport::manual(&cameras, &offsets)?)
+        }
+        (SyncMode::None, None) => None,
+    };
+    let frames_2d = match &sync {
+        Some(report) => {
+            print_offsets(report);
+            timing_s.insert("sync".into(), sync_started.elapsed().as_secs_f64());
+            upose3d::sync::apply_offsets(
+                take_2d.frames.clone(),
+                &report.frame_offsets(),
+                &Vec::new(),
+            )
+        }
+        None => take_2d.frames.clone(),
+    };
+    let take_2d = take::Take2d {
+        frames: frames_2d,
+        mirrored_views: take_2d.mirrored_views,
+    };
 
     let name = args.name.clone().unwrap_or_else(|| {
         args.input
@@ -400,17 +460,37 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         method: args.method,
         ..Default::default()
     };
+    let files = take::TakeFiles {
+        out_dir: &args.out,
+        name: &name,
+        axes: args.trc_axes,
+        formats: &args.formats,
+        frame_rate,
+    };
+    if args.max_persons > 1 {
+        let (output, written) = take::solve_persons_and_write(
+            &pipeline,
+            &specs,
+            &blazepose.joints,
+            take_2d.frames,
+            &options,
+            &files,
+            sync,
+            timing_s,
+        )
+        .await?;
+        print_persons_summary(&output, started.elapsed().as_secs_f64());
+        print_written(&written);
+        return Ok(());
+    }
     let (output, written) = take::solve_and_write(
         &pipeline,
         &specs,
         &blazepose,
-        frames_2d,
+        take_2d.single_person(),
         &options,
-        frame_rate,
-        &args.out,
-        &name,
-        args.trc_axes,
-        &args.formats,
+        &files,
+        sync,
         timing_s,
     )
     .await?;
@@ -452,13 +532,96 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
             fit.count,
         );
     }
+    print_written(&written);
+    Ok(())
+}
+
+/// `--offsets cam01=0,cam02=3` in camera order (unnamed cameras 0); `None` when empty.
+fn parse_offsets(
+    given: &[String],
+    cameras: &[upose3d::camera::Camera],
+) -> anyhow::Result<Option<Vec<i64>>> {
+    if given.is_empty() {
+        return Ok(None);
+    }
+    let mut offsets = vec![0i64; cameras.len()];
+    for item in given {
+        let (name, value) = item
+            .split_once('=')
+            .with_context(|| format!("--offsets: `{item}` is not camera=frames"))?;
+        let c = cameras
+            .iter()
+            .position(|c| c.name() == name.trim())
+            .with_context(|| {
+                let names: Vec<&str> = cameras.iter().map(|c| c.name()).collect();
+                format!(
+                    "--offsets: no camera `{name}` in the calibration ({})",
+                    names.join(", ")
+                )
+            })?;
+        offsets[c] = value
+            .trim()
+            .parse()
+            .with_context(|| format!("--offsets: `{value}` is not a whole number of frames"))?;
+    }
+    Ok(Some(offsets))
+}
+
+/// The offsets found from the take's 2D keypoints (score threshold applied).
+fn auto_offsets(
+    cameras: &[upose3d::camera::Camera],
+    take_2d: &take::Take2d,
+    max_offset: usize,
+) -> anyhow::Result<upose3d::sync::SyncReport> {
+    let keypoints = upose3d::pipeline::map_persons(&take_2d.frames, |p| {
+        take::solve_keypoints(Some(p), p.len()).keypoints
+    });
+    Ok(upose3d::sync::Synchronizer::new(cameras, &keypoints, max_offset).offsets()?)
+}
+
+fn print_offsets(report: &upose3d::sync::SyncReport) {
+    eprintln!("  frame offsets ({}):", report.mode);
+    for o in &report.offsets {
+        let cost = o
+            .cost_px
+            .map_or(String::new(), |c| format!(", epipolar {c:.1} px"));
+        let confidence = o
+            .confidence
+            .map_or(String::new(), |c| format!(", confidence {c:.2}"));
+        eprintln!("    {} {:+}{cost}{confidence}", o.camera, o.offset);
+    }
+}
+
+fn print_persons_summary(output: &take::PersonsTakeOutput, seconds: f64) {
+    eprintln!(
+        "{} frames, {} people tracked, {:.1} s in all",
+        output.frames.len(),
+        output.tracks.len(),
+        seconds
+    );
+    for track in &output.tracks {
+        let mut errors: Vec<f64> = output
+            .frames
+            .iter()
+            .flat_map(|f| f.persons.iter().filter(|p| p.id == track.id))
+            .flat_map(|p| p.pose.reprojection_error_px.iter().flatten().copied())
+            .collect();
+        errors.sort_by(f64::total_cmp);
+        let median = errors.get(errors.len() / 2).copied().unwrap_or(f64::NAN);
+        eprintln!(
+            "  person {}: frames {}–{}, found in {}, median reprojection error {median:.1} px",
+            track.id, track.first_frame, track.last_frame, track.frames
+        );
+    }
+}
+
+fn print_written(written: &take::Written) {
     for path in &written.files {
         eprintln!("wrote {}", path.display());
     }
     for reason in &written.skipped {
         eprintln!("warning: not written: {reason}");
     }
-    Ok(())
 }
 
 async fn refine_rig(args: RefineRigArgs) -> anyhow::Result<()> {
@@ -477,12 +640,13 @@ async fn refine_rig(args: RefineRigArgs) -> anyhow::Result<()> {
             (None, None),
         )?;
         let mut timing_s = BTreeMap::new();
-        let (blazepose, frames_2d, _) = estimate_take_folder(
+        let (blazepose, take_2d, _) = estimate_take_folder(
             &args.input,
             &specs,
             &pipeline,
             &args.models,
             args.max_frames,
+            1,
             None,
             &mut timing_s,
         )
@@ -490,7 +654,7 @@ async fn refine_rig(args: RefineRigArgs) -> anyhow::Result<()> {
         take::take_clip(
             &specs,
             &blazepose.joints,
-            &frames_2d,
+            &take_2d.single_person(),
             upose3d::triangulate::mle::Solver3d::Newton,
         )?
     } else {

@@ -542,9 +542,19 @@ pub struct PosesOptions {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schema(value_type = Option<Object>)]
     pub bone_lengths: Option<BoneLengths>,
+    /// Most people per view (default 1: one person, `PosesResponse`). Above 1
+    /// every person found is associated across views and tracked over the
+    /// frames, and the answer is a `PosesPersonsResponse` (at most 16).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_persons: Option<usize>,
 }
 
 impl PosesOptions {
+    /// Whether the request asks for several people per view.
+    pub fn has_persons(&self) -> bool {
+        self.max_persons.is_some_and(|n| n > 1)
+    }
+
     /// The options of the 3D stage.
     pub fn triangulation(&self) -> TriangulateOptions {
         TriangulateOptions {
@@ -632,6 +642,28 @@ pub struct View2dOutput {
     /// Where the crop came from: `detector`, `tracking` or `box`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub crop: Option<String>,
+    /// `max_persons` > 1: the index of this 2D person in its view (what
+    /// `persons[].views_2d` refers to).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub person: Option<usize>,
+}
+
+/// The response of `/v1/poses` with `options.max_persons` > 1: as
+/// `PersonsResponse`, with the 2D persons of every view when asked for.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct PosesPersonsResponse {
+    pub joints: Vec<String>,
+    pub units: String,
+    pub method: Method,
+    pub frames: Vec<PersonsFrameOutput>,
+    pub tracks: Vec<TrackOutput>,
+    /// `options.return_2d`: per frame, one entry per 2D person of each view
+    /// (`person` its index in the view; a view with nobody has one entry without).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub views_2d: Option<Vec<Vec<View2dOutput>>>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
+    pub timing_ms: BTreeMap<String, f64>,
 }
 
 /// The response of `/v1/poses`.

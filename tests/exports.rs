@@ -147,6 +147,7 @@ fn take(frames: usize, hidden: impl Fn(usize, usize) -> bool) -> TakeOutput {
             .collect(),
         keypoints2d,
         rig_health: Vec::new(),
+        sync: None,
         timing_s: BTreeMap::new(),
     }
 }

@@ -10,6 +10,7 @@ use std::sync::Arc;
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Request, State};
 use axum::http::header::CONTENT_TYPE;
+use axum::response::{IntoResponse, Response};
 use axum::Json;
 use base64::Engine;
 
@@ -18,7 +19,7 @@ use super::triangulate::{record_stages, resolve_cameras};
 use super::AppState;
 use crate::camera::CameraSpec;
 use crate::pipeline::{ImageSource, PosesInput, ViewImageInput, MAX_VIEW_IMAGES};
-use crate::schema::{PosesRequest, PosesResponse};
+use crate::schema::{PosesPersonsResponse, PosesRequest, PosesResponse};
 
 /// Multipart part holding the request's JSON.
 pub const METADATA_PART: &str = "metadata";
@@ -27,7 +28,9 @@ pub const METADATA_PART: &str = "metadata";
 #[utoipa::path(post, path = "/v1/poses", tag = "pose", request_body(content = PosesRequest,
     description = "JSON with base64 images, or multipart/form-data: a `metadata` part with this JSON (views name their image `part`) and one binary JPEG/PNG part per view image"),
     responses(
-    (status = 200, body = PosesResponse),
+    (status = 200, description = "`PosesResponse`; `PosesPersonsResponse` when `options.max_persons` > 1", content(
+        (PosesResponse = "application/json"),
+        (PosesPersonsResponse = "application/json"))),
     (status = 400, description = "malformed JSON or multipart body", body = ErrorBody),
     (status = 413, description = "too large: body, pixels, or frames × views", body = ErrorBody),
     (status = 422, description = "semantically invalid; `field` names the JSON path", body = ErrorBody),
@@ -36,7 +39,7 @@ pub const METADATA_PART: &str = "metadata";
 pub async fn poses(
     State(state): State<Arc<AppState>>,
     request: Request,
-) -> Result<Json<PosesResponse>, ApiError> {
+) -> Result<Response, ApiError> {
     let multipart = request
         .headers()
         .get(CONTENT_TYPE)
@@ -52,10 +55,16 @@ pub async fn poses(
         (request, None)
     };
     let cameras = resolve_cameras(&state, request.cameras.as_ref(), request.rig.as_ref())?;
+    let persons = request.options.has_persons();
     let input = gather_images(request, cameras, parts)?;
+    if persons {
+        let (response, stages) = state.pipeline.estimate_poses_persons(input).await?;
+        record_stages(&state, &stages);
+        return Ok(Json(response).into_response());
+    }
     let (response, stages) = state.pipeline.estimate_poses(input).await?;
     record_stages(&state, &stages);
-    Ok(Json(response))
+    Ok(Json(response).into_response())
 }
 
 /// Reads every part of a multipart body: the `metadata` JSON and the image parts by name.

@@ -46,6 +46,16 @@ pub enum CropRequest {
     Box([f64; 4]),
 }
 
+/// One crop for the landmark model: the view (index into the frame's images)
+/// and where its ROI came from.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct CropJob {
+    pub view: usize,
+    pub roi: Roi,
+    pub source: RoiSource,
+    pub detection_score: Option<f64>,
+}
+
 /// Where a crop came from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -295,8 +305,25 @@ impl BlazePose {
         views: &[usize],
         rois: &mut [Option<(Roi, RoiSource, Option<f64>)>],
     ) -> Result<(), EstimatorError> {
+        let detected = self.detections(images, views).await?;
+        for (&view, found) in views.iter().zip(detected) {
+            rois[view] = found
+                .into_iter()
+                .next()
+                .map(|(roi, score)| (roi, RoiSource::Detector, Some(score)));
+        }
+        Ok(())
+    }
+
+    /// Every usable detection of each of `views` after weighted NMS, best first:
+    /// its landmark ROI and score.
+    pub(super) async fn detections(
+        &self,
+        images: &[Arc<RgbImage>],
+        views: &[usize],
+    ) -> Result<Vec<Vec<(Roi, f64)>>, EstimatorError> {
         if views.is_empty() {
-            return Ok(());
+            return Ok(Vec::new());
         }
         let batch: Vec<Arc<RgbImage>> = views.iter().map(|&i| Arc::clone(&images[i])).collect();
         let pre = self.detector_input.clone();
@@ -320,20 +347,24 @@ impl BlazePose {
                 ),
             });
         }
-        for (n, &view) in views.iter().enumerate() {
-            let image = &images[view];
-            let best = best_detection(
-                &regressors[n * per_view * REGRESSOR_VALUES..(n + 1) * per_view * REGRESSOR_VALUES],
-                &scores[n * per_view..(n + 1) * per_view],
-                &self.anchors,
-            );
-            rois[view] = best.and_then(|d| {
-                let roi = detection_roi(&d, image.width(), image.height());
-                roi.is_usable()
-                    .then_some((roi, RoiSource::Detector, Some(d.score)))
-            });
-        }
-        Ok(())
+        Ok(views
+            .iter()
+            .enumerate()
+            .map(|(n, &view)| {
+                let image = &images[view];
+                let found = detector::weighted_nms(detector::decode(
+                    &regressors
+                        [n * per_view * REGRESSOR_VALUES..(n + 1) * per_view * REGRESSOR_VALUES],
+                    &scores[n * per_view..(n + 1) * per_view],
+                    &self.anchors,
+                ));
+                found
+                    .iter()
+                    .map(|d| (detection_roi(d, image.width(), image.height()), d.score))
+                    .filter(|(roi, _)| roi.is_usable())
+                    .collect()
+            })
+            .collect())
     }
 
     /// Runs the landmark model on every view that has a ROI, in one batch.
@@ -342,6 +373,18 @@ impl BlazePose {
         images: &[Arc<RgbImage>],
         rois: &[Option<(Roi, RoiSource, Option<f64>)>],
     ) -> Result<Vec<ViewPose>, EstimatorError> {
+        let jobs: Vec<CropJob> = rois
+            .iter()
+            .enumerate()
+            .filter_map(|(view, r)| {
+                r.map(|(roi, source, detection_score)| CropJob {
+                    view,
+                    roi,
+                    source,
+                    detection_score,
+                })
+            })
+            .collect();
         let mut poses = vec![
             ViewPose::NoPerson {
                 reason: "no person detected",
@@ -349,23 +392,34 @@ impl BlazePose {
             };
             images.len()
         ];
-        let views: Vec<usize> = (0..images.len()).filter(|&i| rois[i].is_some()).collect();
-        if views.is_empty() {
-            return Ok(poses);
+        for (job, pose) in jobs.iter().zip(self.landmarks_batch(images, &jobs).await?) {
+            poses[job.view] = pose;
         }
-        let jobs: Vec<(Arc<RgbImage>, Roi)> = views
+        Ok(poses)
+    }
+
+    /// The landmark model on every crop of `jobs`, in one batch: one pose each.
+    pub(super) async fn landmarks_batch(
+        &self,
+        images: &[Arc<RgbImage>],
+        jobs: &[CropJob],
+    ) -> Result<Vec<ViewPose>, EstimatorError> {
+        if jobs.is_empty() {
+            return Ok(Vec::new());
+        }
+        let crops: Vec<(Arc<RgbImage>, Roi)> = jobs
             .iter()
-            .filter_map(|&i| rois[i].map(|(roi, _, _)| (Arc::clone(&images[i]), roi)))
+            .map(|job| (Arc::clone(&images[job.view]), job.roi))
             .collect();
         let pre = self.landmark_input.clone();
-        let input = blocking(move || cropped_batch(&jobs, &pre)).await??;
+        let input = blocking(move || cropped_batch(&crops, &pre)).await??;
         let name = input_name(&self.landmark);
         let outputs = self.landmark.pool.run(vec![(name, input)]).await?;
         let model = &self.landmark.name;
         let raw = output_slice(model, &outputs, LANDMARKS)?;
         let heatmap = output_slice(model, &outputs, HEATMAP)?;
         let flags = output_slice(model, &outputs, POSE_FLAG)?;
-        let n = views.len();
+        let n = jobs.len();
         if raw.len() != n * LANDMARK_VALUES
             || heatmap.len() != n * HEATMAP_VALUES
             || flags.len() != n
@@ -376,32 +430,31 @@ impl BlazePose {
                 message: format!("unexpected output sizes for a batch of {n}"),
             });
         }
-        for (b, &view) in views.iter().enumerate() {
-            let Some((roi, source, detection_score)) = rois[view] else {
-                continue;
-            };
-            let pose_score = f64::from(flags[b]);
-            if !(pose_score >= MIN_POSE_SCORE) {
-                poses[view] = ViewPose::NoPerson {
-                    reason: "pose score below threshold",
-                    pose_score: Some(pose_score),
-                };
-                continue;
-            }
-            let decoded = landmarks::decode(
-                &raw[b * LANDMARK_VALUES..(b + 1) * LANDMARK_VALUES],
-                &heatmap[b * HEATMAP_VALUES..(b + 1) * HEATMAP_VALUES],
-                &roi,
-            );
-            poses[view] = ViewPose::Person(Box::new(self.person(
-                roi,
-                source,
-                detection_score,
-                pose_score,
-                decoded,
-            )));
-        }
-        Ok(poses)
+        Ok(jobs
+            .iter()
+            .enumerate()
+            .map(|(b, job)| {
+                let pose_score = f64::from(flags[b]);
+                if !(pose_score >= MIN_POSE_SCORE) {
+                    return ViewPose::NoPerson {
+                        reason: "pose score below threshold",
+                        pose_score: Some(pose_score),
+                    };
+                }
+                let decoded = landmarks::decode(
+                    &raw[b * LANDMARK_VALUES..(b + 1) * LANDMARK_VALUES],
+                    &heatmap[b * HEATMAP_VALUES..(b + 1) * HEATMAP_VALUES],
+                    &job.roi,
+                );
+                ViewPose::Person(Box::new(self.person(
+                    job.roi,
+                    job.source,
+                    job.detection_score,
+                    pose_score,
+                    decoded,
+                )))
+            })
+            .collect())
     }
 
     fn person(
@@ -439,17 +492,6 @@ fn input_name(model: &LoadedModel) -> String {
         .inputs
         .first()
         .map_or_else(|| "image".to_string(), |i| i.name.clone())
-}
-
-/// The best detection after weighted NMS (MediaPipe tracks one person).
-fn best_detection(
-    regressors: &[f32],
-    logits: &[f32],
-    anchors: &[Vector2<f64>],
-) -> Option<Detection> {
-    detector::weighted_nms(detector::decode(regressors, logits, anchors))
-        .into_iter()
-        .next()
 }
 
 /// The landmark ROI of a detection (`docs/blazepose.md` §2): keypoints 0 and 1,

@@ -143,9 +143,9 @@ impl MirrorCheck {
         flipped
     }
 
-    /// Swaps every left/right pair of a view's keypoints.
-    pub fn relabel(&self, keypoints: &mut Vec<Keypoint2d>) {
-        let original = keypoints.clone();
+    /// Swaps every left/right pair of a view's keypoints (or of anything kept per joint).
+    pub fn relabel<T: Clone>(&self, keypoints: &mut [T]) {
+        let original = keypoints.to_vec();
         for (k, &twin) in self.permutation.iter().enumerate() {
             if let (Some(slot), Some(source)) = (keypoints.get_mut(k), original.get(twin)) {
                 *slot = source.clone();

@@ -1,7 +1,8 @@
 //! 2D estimation (DESIGN.md steps 1–2): the person crop of each view and its 2D
 //! keypoints with per-axis uncertainty, in raw image pixels. Two families:
 //! `blazepose` (detector + landmark model, sigma from the heatmap, tracking over
-//! consecutive frames; the shipped default) and `rle` (HRNet/CPN with an RLE head,
+//! consecutive frames; the shipped default; `persons` for several people per
+//! view) and `rle` (HRNet/CPN with an RLE head,
 //! from a person box). `image` owns the crop sampler shared by both, `roi` the
 //! crop geometry.
 
@@ -10,6 +11,7 @@ pub mod detector;
 pub mod image;
 pub mod landmarks;
 pub mod mirror;
+pub mod persons;
 pub mod rle;
 pub mod roi;
 pub mod sigma;
@@ -21,6 +23,7 @@ use thiserror::Error;
 
 pub use blazepose::{BlazePose, CropRequest, PersonPose, RoiSource, Tracker, ViewPose};
 pub use mirror::MirrorCheck;
+pub use persons::PersonsTracker;
 pub use rle::RleEstimator;
 pub use roi::Roi;
 pub use sigma::{SigmaCalibration, SigmaError};

@@ -19,6 +19,7 @@ mod images;
 mod output;
 mod persons;
 mod poses;
+mod poses_persons;
 mod rig;
 mod solve;
 mod stage2d;
@@ -39,7 +40,8 @@ pub use images::{
 };
 pub use output::null_frames;
 pub use persons::{
-    validate_persons, PersonsClip, SolvedPersons, MAX_ASSOCIATION_PAIRS, MAX_PERSONS_PER_VIEW,
+    map_persons, validate_persons, PersonsClip, SolvedPersons, MAX_ASSOCIATION_PAIRS,
+    MAX_PERSONS_PER_VIEW,
 };
 pub use poses::DEFAULT_KEYPOINT_SCORE;
 pub use rig::{clip_health, health_warnings, refine_clip, refine_clip_now, MAX_HEALTH_POINTS};

@@ -20,7 +20,10 @@ use super::{Pipeline, StageTimes};
 use crate::associate::{
     AssociationParams, Associator, Tracker, TrackerParams, Unmatched, DEFAULT_MIN_COMMON_JOINTS,
 };
+use nalgebra::Vector2;
+
 use crate::camera::{Camera, CameraSpec};
+use crate::estimator::{Keypoint2d, MirrorCheck};
 use crate::schema::{
     PersonOutput, PersonsFrameOutput, TrackOutput, TriangulateOptions, TriangulateRequest,
     UnmatchedOutput, UnmatchedReason, ViewInput,
@@ -46,6 +49,9 @@ pub struct PersonsClip {
     /// (their keypoints are cleared).
     duplicates: BTreeMap<(usize, usize, usize), usize>,
     solver: Solver3d,
+    /// Relabel each person's views mirrored against its other views (the
+    /// images-in paths, as their one-person 2D stage does).
+    mirror: Option<MirrorCheck>,
 }
 
 /// The answer of a multi-person request.
@@ -68,7 +74,6 @@ pub fn validate_persons(
     let threshold = score_threshold(&request.options)?;
     let joints = request.joints.len();
     let mut frames = Vec::with_capacity(request.frames.len());
-    let mut duplicates = BTreeMap::new();
     for (f, frame) in request.frames.iter().enumerate() {
         let mut by_camera: Vec<Option<Vec<ViewKeypoints>>> = vec![None; cameras.len()];
         for (v, view) in frame.views.iter().enumerate() {
@@ -79,14 +84,7 @@ pub fn validate_persons(
                 &view.camera,
                 &format!("{path}.camera"),
             )?;
-            let mut persons = view_persons(view, joints, &path, threshold)?;
-            // A repeat is listed as such and never taken: the association sees
-            // no keypoints of it.
-            for (p, q) in repeated_persons(&persons) {
-                duplicates.insert((f, index, p), q);
-                persons[p].keypoints.fill(None);
-            }
-            by_camera[index] = Some(persons);
+            by_camera[index] = Some(view_persons(view, joints, &path, threshold)?);
         }
         frames.push(
             by_camera
@@ -95,14 +93,93 @@ pub fn validate_persons(
                 .collect(),
         );
     }
-    Ok(PersonsClip {
+    Ok(PersonsClip::new(
         cameras,
         units,
-        joints: request.joints.clone(),
+        request.joints.clone(),
         frames,
-        duplicates,
-        solver: solver_3d(request.options.solver),
-    })
+        solver_3d(request.options.solver),
+    ))
+}
+
+impl PersonsClip {
+    /// The clip of `frames[frame][camera in rig order][person]`. A person that
+    /// repeats an earlier one of its view exactly is listed as such and never
+    /// taken: the association sees no keypoints of it.
+    pub fn new(
+        cameras: Vec<Camera>,
+        units: String,
+        joints: Vec<String>,
+        mut frames: Vec<Vec<Vec<ViewKeypoints>>>,
+        solver: Solver3d,
+    ) -> Self {
+        let mut duplicates = BTreeMap::new();
+        for (f, frame) in frames.iter_mut().enumerate() {
+            for (c, persons) in frame.iter_mut().enumerate() {
+                for (p, q) in repeated_persons(persons) {
+                    duplicates.insert((f, c, p), q);
+                    persons[p].keypoints.fill(None);
+                }
+            }
+        }
+        Self {
+            cameras,
+            units,
+            joints,
+            frames,
+            duplicates,
+            solver,
+            mirror: None,
+        }
+    }
+
+    /// A 413 when the frames hold more pairs of 2D persons in different views
+    /// than [`MAX_ASSOCIATION_PAIRS`] (the association's work grows with them).
+    pub fn check_association_pairs(&self) -> Result<(), PipelineError> {
+        let pairs: usize = self
+            .frames
+            .iter()
+            .map(|frame| pairs_across_views(frame.iter().map(Vec::len)))
+            .sum();
+        if pairs > MAX_ASSOCIATION_PAIRS {
+            return Err(too_many_pairs(pairs));
+        }
+        Ok(())
+    }
+
+    /// The clip with the left/right mirror check on every person's views.
+    pub fn with_mirror_check(mut self) -> Self {
+        self.mirror = Some(MirrorCheck::new(&self.cameras, &self.joints));
+        self
+    }
+}
+
+/// Relabels the views of one person's frame whose left/right labels are
+/// mirrored against its other views; returns how many.
+fn relabel_mirrored_views(mirror: &MirrorCheck, frame: &mut [ViewKeypoints]) -> usize {
+    let views: Vec<Option<Vec<Keypoint2d>>> = frame
+        .iter()
+        .map(|view| {
+            view.keypoints.iter().any(Option::is_some).then(|| {
+                view.keypoints
+                    .iter()
+                    .zip(&view.sigma)
+                    .map(|(k, s)| Keypoint2d {
+                        xy: k.map_or(Vector2::repeat(f64::NAN), Vector2::from),
+                        sigma: Vector2::from(*s),
+                        // A missing joint takes no part in the check.
+                        score: k.map_or(Some(0.0), |_| None),
+                    })
+                    .collect()
+            })
+        })
+        .collect();
+    let mirrored = mirror.mirrored(&views);
+    for &c in &mirrored {
+        mirror.relabel(&mut frame[c].keypoints);
+        mirror.relabel(&mut frame[c].sigma);
+    }
+    mirrored.len()
 }
 
 fn validate_person_sizes(request: &TriangulateRequest) -> Result<(), PipelineError> {
@@ -110,7 +187,6 @@ fn validate_person_sizes(request: &TriangulateRequest) -> Result<(), PipelineErr
     let mut persons = 0;
     let mut pairs = 0;
     for (f, frame) in request.frames.iter().enumerate() {
-        let (mut in_frame, mut squares) = (0, 0);
         for (v, view) in frame.views.iter().enumerate() {
             let count = view.persons.as_ref().map_or(1, Vec::len);
             if count > MAX_PERSONS_PER_VIEW {
@@ -119,17 +195,17 @@ fn validate_person_sizes(request: &TriangulateRequest) -> Result<(), PipelineErr
                     format!("{count} persons; at most {MAX_PERSONS_PER_VIEW} per view"),
                 ));
             }
-            in_frame += count;
-            squares += count * count;
+            persons += count;
         }
-        persons += in_frame;
-        pairs += (in_frame * in_frame - squares) / 2;
+        pairs += pairs_across_views(
+            frame
+                .views
+                .iter()
+                .map(|view| view.persons.as_ref().map_or(1, Vec::len)),
+        );
     }
     if pairs > MAX_ASSOCIATION_PAIRS {
-        return Err(PipelineError::too_large(format!(
-            "{pairs} pairs of 2D persons in different views to associate; at most \
-             {MAX_ASSOCIATION_PAIRS} per request (fewer frames, cameras or persons per request)"
-        )));
+        return Err(too_many_pairs(pairs));
     }
     let keypoints = persons * request.joints.len();
     if keypoints > MAX_KEYPOINTS {
@@ -138,6 +214,32 @@ fn validate_person_sizes(request: &TriangulateRequest) -> Result<(), PipelineErr
         )));
     }
     Ok(())
+}
+
+/// `f` of every 2D person of `frames[frame][camera][person]`, in the same layout.
+pub fn map_persons<T, U>(frames: &[Vec<Vec<T>>], f: impl Fn(&T) -> U) -> Vec<Vec<Vec<U>>> {
+    frames
+        .iter()
+        .map(|frame| {
+            frame
+                .iter()
+                .map(|persons| persons.iter().map(&f).collect())
+                .collect()
+        })
+        .collect()
+}
+
+/// The pairs of 2D persons in different views of one frame, from each view's count.
+fn pairs_across_views(counts: impl Iterator<Item = usize>) -> usize {
+    let (total, squares) = counts.fold((0, 0), |(t, s), n| (t + n, s + n * n));
+    (total * total - squares) / 2
+}
+
+fn too_many_pairs(pairs: usize) -> PipelineError {
+    PipelineError::too_large(format!(
+        "{pairs} pairs of 2D persons in different views to associate; at most \
+         {MAX_ASSOCIATION_PAIRS} per request (fewer frames, cameras or persons per request)"
+    ))
 }
 
 /// The 2D persons of one view: its `persons`, or its `keypoints` as one person.
@@ -293,34 +395,41 @@ impl PersonsClip {
     }
 
     /// The single-person clip of one id over `first..=last`: the 2D person it
-    /// took in each camera where it was found, nothing elsewhere.
+    /// took in each camera where it was found, nothing elsewhere; and how many
+    /// of its views were relabelled as mirrored.
     fn person_clip(
         &self,
         first: usize,
         members_by_frame: &BTreeMap<usize, &[Option<usize>]>,
         last: usize,
-    ) -> Clip {
+    ) -> (Clip, usize) {
         let joints = self.joints.len();
+        let mut relabelled = 0;
         let frames = (first..=last)
             .map(|f| {
                 let members = members_by_frame.get(&f);
-                (0..self.cameras.len())
+                let mut frame: Vec<ViewKeypoints> = (0..self.cameras.len())
                     .map(|v| {
                         members
                             .and_then(|m| m[v])
                             .map_or_else(|| missing_view(joints), |p| self.frames[f][v][p].clone())
                     })
-                    .collect()
+                    .collect();
+                if let Some(mirror) = &self.mirror {
+                    relabelled += relabel_mirrored_views(mirror, &mut frame);
+                }
+                frame
             })
             .collect();
-        Clip {
+        let clip = Clip {
             cameras: self.cameras.clone(),
             units: self.units.clone(),
             joints: self.joints.clone(),
             frames,
             solver: self.solver,
             image_density: None,
-        }
+        };
+        (clip, relabelled)
     }
 }
 
@@ -367,7 +476,12 @@ impl Pipeline {
             ) else {
                 continue;
             };
-            let person_clip = clip.person_clip(first, members_by_frame, last);
+            let (person_clip, relabelled) = clip.person_clip(first, members_by_frame, last);
+            if relabelled > 0 {
+                warnings.push(format!(
+                    "person {id}: {relabelled} view(s) had mirrored left/right labels and were relabelled"
+                ));
+            }
             let (_, solved) = self.solve_clip(person_clip, options).await?;
             stages.add(&solved.stages);
             for warning in solved.warnings {

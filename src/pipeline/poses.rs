@@ -11,13 +11,26 @@ use super::clip::{solver_3d, validate_min_views, Clip};
 use super::error::PipelineError;
 use super::images::{check_images, plan, PosePlan, PosesInput};
 use super::output::null_frames;
+use super::persons::MAX_PERSONS_PER_VIEW;
 use super::solve::Solved;
 use super::stage2d::{accepted_person, clip_keypoints, estimate_2d, Stack2d};
 use super::{Pipeline, StageTimes};
+use crate::camera::Camera;
 use crate::compiler::RefinedClip;
-use crate::estimator::{RoiSource, ViewPose};
+use crate::estimator::{Keypoint2d, PersonPose, RoiSource, ViewPose};
 use crate::schema::{PosesOptions, PosesResponse, View2dOutput};
 use crate::triangulate::MIN_VIEWS;
+
+/// An images-in request after its checks, before the 2D stage.
+pub(super) struct PreparedPoses {
+    pub started: Instant,
+    pub options: PosesOptions,
+    pub keypoint_threshold: f64,
+    pub pose_threshold: f64,
+    pub stack: Stack2d,
+    pub plan: PosePlan,
+    pub warnings: Vec<String>,
+}
 
 /// Default `keypoint_score_threshold`.
 pub const DEFAULT_KEYPOINT_SCORE: f64 = 0.3;
@@ -91,12 +104,9 @@ impl Pipeline {
         }
     }
 
-    /// The whole images-in pipeline on gathered images: the response (its
-    /// `timing_ms` filled, `total` included) and the time of every stage.
-    pub async fn estimate_poses(
-        &self,
-        input: PosesInput,
-    ) -> Result<(PosesResponse, StageTimes), PipelineError> {
+    /// What every images-in request does first: options checked, the 2D stack
+    /// chosen, the plan made and its images checked.
+    pub(super) fn prepare_poses(&self, input: PosesInput) -> Result<PreparedPoses, PipelineError> {
         let started = Instant::now();
         let options = input.options.clone();
         let keypoint_threshold = threshold(
@@ -110,14 +120,45 @@ impl Pipeline {
             "options.pose_score_threshold",
         )?;
         validate_min_views(options.min_views)?;
+        if options.max_persons == Some(0) {
+            return Err(PipelineError::invalid(
+                "options.max_persons",
+                format!("0: must be 1 to {MAX_PERSONS_PER_VIEW}"),
+            ));
+        }
         self.check_window(&options)?;
         let stack = self.stack_for(&options)?;
         let mut plan = plan(input, stack.joints())?;
         let mut warnings = Vec::new();
-        let mut stages = StageTimes::default();
-
         check_images(&mut plan, &mut warnings)?;
         plan.keep_cameras_with_images();
+        Ok(PreparedPoses {
+            started,
+            options,
+            keypoint_threshold,
+            pose_threshold,
+            stack,
+            plan,
+            warnings,
+        })
+    }
+
+    /// The whole images-in pipeline on gathered images: the response (its
+    /// `timing_ms` filled, `total` included) and the time of every stage.
+    pub async fn estimate_poses(
+        &self,
+        input: PosesInput,
+    ) -> Result<(PosesResponse, StageTimes), PipelineError> {
+        let PreparedPoses {
+            started,
+            options,
+            keypoint_threshold,
+            pose_threshold,
+            stack,
+            plan,
+            mut warnings,
+        } = self.prepare_poses(input)?;
+        let mut stages = StageTimes::default();
         let (poses, times) = estimate_2d(&stack, &plan, &mut warnings).await?;
         stages.push("decode", times.decode);
         stages.push("estimator2d", times.estimate);
@@ -230,7 +271,6 @@ fn views_2d(
                     let pose = pose.as_ref()?;
                     let camera = &plan.cameras[c];
                     let person = accepted_person(Some(pose), pose_threshold);
-                    let pick = |k: usize| person.and_then(|p| p.keypoints.get(k));
                     let compiler = refined.and_then(|r| r.get(f)).and_then(|r| r.get(c));
                     let compiler_points = compiler.map(|joints| {
                         joints
@@ -245,47 +285,66 @@ fn views_2d(
                             })
                             .collect::<Vec<_>>()
                     });
-                    Some(View2dOutput {
-                        camera: camera.name().to_string(),
-                        keypoints: plan
-                            .estimator_index
-                            .iter()
-                            .map(|&k| pick(k).map(|kp| [kp.xy.x, kp.xy.y]))
-                            .collect(),
-                        sigma: plan
-                            .estimator_index
-                            .iter()
-                            .map(|&k| pick(k).map(|kp| [kp.sigma.x, kp.sigma.y]))
-                            .collect(),
-                        scores: plan
-                            .estimator_index
-                            .iter()
-                            .map(|&k| pick(k).and_then(|kp| kp.score))
-                            .collect(),
-                        compiler_keypoints: compiler_points
-                            .as_ref()
-                            .map(|v| v.iter().map(|p| p.map(|p| p.0)).collect()),
-                        compiler_sigma: compiler_points
-                            .as_ref()
-                            .map(|v| v.iter().map(|p| p.map(|p| p.1)).collect()),
-                        bbox: pose
-                            .person()
-                            .map(|p| p.person_box.unwrap_or_else(|| roi_bounds(&p.roi))),
-                        score: match pose {
+                    let mut out = view_2d_output(
+                        plan,
+                        camera,
+                        person,
+                        pose.person(),
+                        match pose {
                             ViewPose::Person(p) => Some(p.pose_score),
                             ViewPose::NoPerson { pose_score, .. } => *pose_score,
                         },
-                        crop: pose.person().map(|p| {
-                            match p.source {
-                                RoiSource::Detector => "detector",
-                                RoiSource::Tracking => "tracking",
-                                RoiSource::Box => "box",
-                            }
-                            .to_string()
-                        }),
-                    })
+                    );
+                    out.compiler_keypoints = compiler_points
+                        .as_ref()
+                        .map(|v| v.iter().map(|p| p.map(|p| p.0)).collect());
+                    out.compiler_sigma = compiler_points
+                        .as_ref()
+                        .map(|v| v.iter().map(|p| p.map(|p| p.1)).collect());
+                    Some(out)
                 })
                 .collect()
         })
         .collect()
+}
+
+/// One view's 2D result: `accepted` the person whose keypoints count (none
+/// under the pose threshold), `found` the crop the estimator ran on.
+pub(super) fn view_2d_output(
+    plan: &PosePlan,
+    camera: &Camera,
+    accepted: Option<&PersonPose>,
+    found: Option<&PersonPose>,
+    score: Option<f64>,
+) -> View2dOutput {
+    let pick = |k: usize| accepted.and_then(|p| p.keypoints.get(k));
+    let per_joint = |f: &dyn Fn(&Keypoint2d) -> Option<[f64; 2]>| {
+        plan.estimator_index
+            .iter()
+            .map(|&k| pick(k).and_then(f))
+            .collect()
+    };
+    View2dOutput {
+        camera: camera.name().to_string(),
+        keypoints: per_joint(&|kp| Some([kp.xy.x, kp.xy.y])),
+        sigma: per_joint(&|kp| Some([kp.sigma.x, kp.sigma.y])),
+        scores: plan
+            .estimator_index
+            .iter()
+            .map(|&k| pick(k).and_then(|kp| kp.score))
+            .collect(),
+        compiler_keypoints: None,
+        compiler_sigma: None,
+        bbox: found.map(|p| p.person_box.unwrap_or_else(|| roi_bounds(&p.roi))),
+        score,
+        crop: found.map(|p| {
+            match p.source {
+                RoiSource::Detector => "detector",
+                RoiSource::Tracking => "tracking",
+                RoiSource::Box => "box",
+            }
+            .to_string()
+        }),
+        person: None,
+    }
 }

@@ -13,7 +13,8 @@ use super::error::PipelineError;
 use super::images::{decode_frame, PosePlan, ViewImage};
 use crate::density::ResidualModel;
 use crate::estimator::{
-    BlazePose, CropRequest, Keypoint2d, MirrorCheck, PersonPose, RleEstimator, Tracker, ViewPose,
+    BlazePose, CropRequest, Keypoint2d, MirrorCheck, PersonPose, PersonsTracker, RleEstimator, Roi,
+    Tracker, ViewPose,
 };
 use crate::triangulate::mle::{ViewKeypoints, DEFAULT_SIGMA_PX};
 use crate::triangulate::MIN_VIEWS;
@@ -162,6 +163,20 @@ async fn rle_frame(
     Ok(())
 }
 
+/// Frame `f` decoded (the time added to `times.decode`) and the cameras with an image in it.
+async fn timed_frame(
+    plan: &PosePlan,
+    f: usize,
+    warnings: &mut Vec<String>,
+    times: &mut Stage2dTimes,
+) -> Result<(Vec<Option<ViewImage>>, Vec<usize>), PipelineError> {
+    let started = Instant::now();
+    let frame = decode_frame(plan, f, warnings).await?;
+    times.decode += started.elapsed();
+    let present = (0..frame.len()).filter(|&c| frame[c].is_some()).collect();
+    Ok((frame, present))
+}
+
 /// The 2D pose of every view of every frame (camera order), frame by frame so
 /// each camera's crop can follow the previous frame's landmarks. Images are
 /// decoded one frame at a time, so memory holds one frame of pixels.
@@ -176,11 +191,8 @@ pub async fn estimate_2d(
     let mirror = MirrorCheck::new(&plan.cameras, stack.joints());
     let mut out = Vec::with_capacity(plan.frames.len());
     for f in 0..plan.frames.len() {
+        let (frame, present) = timed_frame(plan, f, warnings, &mut times).await?;
         let started = Instant::now();
-        let frame = decode_frame(plan, f, warnings).await?;
-        times.decode += started.elapsed();
-        let started = Instant::now();
-        let present: Vec<usize> = (0..cameras).filter(|&c| frame[c].is_some()).collect();
         let mut by_camera: Vec<Option<ViewPose>> = vec![None; cameras];
         if let Some(blazepose) = stack.blazepose() {
             let poses = blazepose_frame(blazepose, &frame, &tracker.crops(), &present).await?;
@@ -199,6 +211,46 @@ pub async fn estimate_2d(
                 plan.cameras[c].name()
             ));
         }
+        out.push(by_camera);
+        times.estimate += started.elapsed();
+    }
+    Ok((out, times))
+}
+
+/// Up to `max_persons` BlazePose poses of every view of every frame (camera
+/// order; empty where a view had no image or nobody), each person's crop
+/// tracked from its previous frame. Left/right mirrors are checked later, per
+/// associated person (`PersonsClip::with_mirror_check`).
+pub async fn estimate_2d_persons(
+    blazepose: &BlazePose,
+    plan: &PosePlan,
+    max_persons: usize,
+    warnings: &mut Vec<String>,
+) -> Result<(Vec<Vec<Vec<PersonPose>>>, Stage2dTimes), PipelineError> {
+    let cameras = plan.cameras.len();
+    let mut times = Stage2dTimes::default();
+    let mut tracker = PersonsTracker::new(cameras);
+    let mut out = Vec::with_capacity(plan.frames.len());
+    for f in 0..plan.frames.len() {
+        let (frame, present) = timed_frame(plan, f, warnings, &mut times).await?;
+        let started = Instant::now();
+        let images: Vec<Arc<RgbImage>> = present
+            .iter()
+            .filter_map(|&c| frame[c].as_ref().map(|v| Arc::clone(&v.image)))
+            .collect();
+        let tracked: Vec<Vec<Roi>> = present
+            .iter()
+            .map(|&c| tracker.tracked().get(c).cloned().unwrap_or_default())
+            .collect();
+        let poses = blazepose
+            .estimate_persons(&images, &tracked, max_persons)
+            .await
+            .map_err(|e| PipelineError::internal(format!("2D estimator: {e}")))?;
+        let mut by_camera: Vec<Vec<PersonPose>> = vec![Vec::new(); cameras];
+        for (&c, persons) in present.iter().zip(poses) {
+            by_camera[c] = persons;
+        }
+        tracker.update(by_camera.iter().map(|p| Some(p.as_slice())));
         out.push(by_camera);
         times.estimate += started.elapsed();
     }
@@ -254,19 +306,28 @@ pub fn clip_keypoints(
                 .iter()
                 .map(|pose| {
                     let person = accepted_person(pose.as_ref(), pose_threshold);
-                    let (keypoints, sigma) = plan
-                        .estimator_index
-                        .iter()
-                        .map(|&k| match person.and_then(|p| p.keypoints.get(k)) {
-                            Some(kp) if usable(kp, keypoint_threshold) => {
-                                (Some([kp.xy.x, kp.xy.y]), [kp.sigma.x, kp.sigma.y])
-                            }
-                            _ => (None, [DEFAULT_SIGMA_PX; 2]),
-                        })
-                        .unzip();
-                    ViewKeypoints { keypoints, sigma }
+                    person_keypoints(plan, person, keypoint_threshold)
                 })
                 .collect()
         })
         .collect()
+}
+
+/// One person's keypoints of the request joints for the 3D stage (none for no person).
+pub fn person_keypoints(
+    plan: &PosePlan,
+    person: Option<&PersonPose>,
+    keypoint_threshold: f64,
+) -> ViewKeypoints {
+    let (keypoints, sigma) = plan
+        .estimator_index
+        .iter()
+        .map(|&k| match person.and_then(|p| p.keypoints.get(k)) {
+            Some(kp) if usable(kp, keypoint_threshold) => {
+                (Some([kp.xy.x, kp.xy.y]), [kp.sigma.x, kp.sigma.y])
+            }
+            _ => (None, [DEFAULT_SIGMA_PX; 2]),
+        })
+        .unzip();
+    ViewKeypoints { keypoints, sigma }
 }

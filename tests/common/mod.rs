@@ -324,18 +324,28 @@ pub fn coco_pose(variant: usize) -> Vec<[f64; 3]> {
 
 /// Registers the Pose2Sim S00 calibration fixture as rig `id`.
 pub async fn register_s00_rig(server: &Server, id: &str) {
-    let toml = std::fs::read(repo_root().join("tests/fixtures/calib/s00_Calib_qualisys.toml"))
-        .expect("calibration fixture");
+    register_rig_file(
+        server,
+        id,
+        "tests/fixtures/calib/s00_Calib_qualisys.toml",
+        "pose2sim",
+    )
+    .await;
+}
+
+/// Registers the calibration file `path` (relative to the repository) as rig `id`.
+pub async fn register_rig_file(server: &Server, id: &str, path: &str, format: &str) {
+    let body = std::fs::read(repo_root().join(path)).expect("calibration fixture");
     let response = reqwest::Client::new()
-        .put(server.url(&format!("/v1/rigs/{id}?format=pose2sim")))
-        .header("content-type", "application/toml")
-        .body(toml)
+        .put(server.url(&format!("/v1/rigs/{id}?format={format}")))
+        .header("content-type", "text/plain")
+        .body(body)
         .send()
         .await
         .expect("PUT rig");
     assert!(
         response.status().is_success(),
-        "PUT rig: {}",
+        "PUT rig {path}: {}",
         response.status()
     );
 }

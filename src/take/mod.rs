@@ -15,7 +15,7 @@ use serde::Serialize;
 use thiserror::Error;
 
 use crate::camera::{cameras_from_specs, Camera, CameraSpec};
-use crate::estimator::{BlazePose, Keypoint2d, MirrorCheck, Tracker, ViewPose};
+use crate::estimator::{BlazePose, Keypoint2d, MirrorCheck, PersonsTracker, Tracker, ViewPose};
 use crate::export::viewer::{viewer_page, ViewerData};
 use crate::export::{
     write_bvh, write_c3d, write_trc, Keypoints2dByFrame, OutputFormat, Track, TrcAxes,
@@ -26,7 +26,11 @@ use crate::pipeline::{
 use crate::rigfit::CameraHealth;
 use crate::schema::{FrameOutput, Method, TriangulateOptions};
 use crate::skeleton::{fit_skeleton, FitReport};
+use crate::sync::SyncReport;
+
+mod persons;
 use crate::triangulate::mle::{Solver3d, ViewKeypoints, DEFAULT_SIGMA_PX};
+pub use persons::{solve_persons_and_write, PersonsTakeOutput};
 
 /// Image files an image-sequence folder may hold.
 const IMAGE_EXTENSIONS: [&str; 3] = ["jpg", "jpeg", "png"];
@@ -291,69 +295,131 @@ pub struct TakeOutput {
     pub sigma2d: Keypoints2dByFrame,
     /// Every camera's health from the take's keypoints (`ok | suspect | off | unknown`).
     pub rig_health: Vec<CameraHealth>,
+    /// The cameras' frame offsets (`--sync auto` or `--offsets`), when asked for.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sync: Option<SyncReport>,
     pub timing_s: std::collections::BTreeMap<String, f64>,
 }
 
 /// The 2D results of one frame kept for the solve: per camera, the 33 keypoints.
 pub type Frame2d = Vec<Option<Vec<Keypoint2d>>>;
 
+/// The 2D persons of one frame: per camera, each person's 33 keypoints (at most
+/// one person when a take is run for one).
+pub type FramePersons2d = Vec<Vec<Vec<Keypoint2d>>>;
+
 /// The 2D stage of a take: every frame, and the views relabelled as mirrored.
 pub struct Take2d {
-    pub frames: Vec<Frame2d>,
-    /// `(frame, cameras)` whose left/right labels were mirrored and swapped back.
+    pub frames: Vec<FramePersons2d>,
+    /// `(frame, cameras)` whose left/right labels were mirrored and swapped back
+    /// (one person per view only: with several, which is which is not known yet).
     pub mirrored_views: Vec<(usize, Vec<usize>)>,
 }
 
-/// Runs the 2D stage over every frame of every camera, tracking per camera.
+impl Take2d {
+    /// Each view's first (one-person takes: only) person, per frame.
+    pub fn single_person(&self) -> Vec<Frame2d> {
+        self.frames
+            .iter()
+            .map(|frame| {
+                frame
+                    .iter()
+                    .map(|persons| persons.first().cloned())
+                    .collect()
+            })
+            .collect()
+    }
+}
+
+/// The next frame of every camera, `None` when any camera has ended.
+fn next_images(readers: &mut [FrameReader]) -> Option<Result<Vec<Arc<RgbImage>>, TakeError>> {
+    let mut images = Vec::with_capacity(readers.len());
+    for reader in readers.iter_mut() {
+        match reader.next_frame()? {
+            Ok(frame) => images.push(Arc::new(frame)),
+            Err(e) => return Some(Err(e)),
+        }
+    }
+    Some(Ok(images))
+}
+
+/// Runs the 2D stage over every frame of every camera, tracking per camera: one
+/// person per view (`max_persons` 1, mirrored views relabelled) or up to
+/// `max_persons`.
 pub async fn estimate_take_2d(
     blazepose: &BlazePose,
     mirror: &MirrorCheck,
     readers: &mut [FrameReader],
     max_frames: Option<usize>,
+    max_persons: usize,
     mut progress: impl FnMut(usize),
 ) -> Result<Take2d, TakeError> {
     let mut tracker = Tracker::new(readers.len());
+    let mut persons_tracker = PersonsTracker::new(readers.len());
     let mut frames = Vec::new();
     let mut mirrored_views = Vec::new();
     while max_frames.is_none_or(|m| frames.len() < m) {
-        let mut images = Vec::with_capacity(readers.len());
-        for reader in readers.iter_mut() {
-            match reader.next_frame() {
-                Some(frame) => images.push(Arc::new(frame?)),
-                None => {
-                    return Ok(Take2d {
-                        frames,
-                        mirrored_views,
-                    })
-                }
+        let Some(images) = next_images(readers) else {
+            break;
+        };
+        let images = images?;
+        let estimator_error =
+            |e: crate::estimator::EstimatorError| TakeError::Estimator(e.to_string());
+        if max_persons > 1 {
+            let poses = blazepose
+                .estimate_persons(&images, persons_tracker.tracked(), max_persons)
+                .await
+                .map_err(estimator_error)?;
+            persons_tracker.update(poses.iter().map(|p| Some(p.as_slice())));
+            frames.push(
+                poses
+                    .into_iter()
+                    .map(|view| view.into_iter().map(|p| p.keypoints).collect())
+                    .collect(),
+            );
+        } else {
+            let poses = blazepose
+                .estimate(&images, &tracker.crops())
+                .await
+                .map_err(estimator_error)?;
+            tracker.update(poses.iter().map(Some));
+            let mut poses: Vec<Option<ViewPose>> = poses.into_iter().map(Some).collect();
+            let mirrored = relabel_mirrored(mirror, &mut poses);
+            if !mirrored.is_empty() {
+                mirrored_views.push((frames.len(), mirrored));
             }
+            frames.push(
+                poses
+                    .iter()
+                    .map(|p| {
+                        p.as_ref()
+                            .and_then(ViewPose::person)
+                            .map(|p| vec![p.keypoints.clone()])
+                            .unwrap_or_default()
+                    })
+                    .collect(),
+            );
         }
-        let poses = blazepose
-            .estimate(&images, &tracker.crops())
-            .await
-            .map_err(|e| TakeError::Estimator(e.to_string()))?;
-        tracker.update(poses.iter().map(Some));
-        let mut poses: Vec<Option<ViewPose>> = poses.into_iter().map(Some).collect();
-        let mirrored = relabel_mirrored(mirror, &mut poses);
-        if !mirrored.is_empty() {
-            mirrored_views.push((frames.len(), mirrored));
-        }
-        frames.push(
-            poses
-                .iter()
-                .map(|p| {
-                    p.as_ref()
-                        .and_then(ViewPose::person)
-                        .map(|p| p.keypoints.clone())
-                })
-                .collect(),
-        );
         progress(frames.len());
     }
     Ok(Take2d {
         frames,
         mirrored_views,
     })
+}
+
+/// One view's person as the 3D stage takes it: keypoints under
+/// [`KEYPOINT_SCORE`] left out.
+pub fn solve_keypoints(view: Option<&[Keypoint2d]>, joints: usize) -> ViewKeypoints {
+    let (keypoints, sigma) = (0..joints)
+        .map(|k| match view.and_then(|v| v.get(k)) {
+            Some(kp) if kp.score.is_none_or(|s| s >= KEYPOINT_SCORE) => {
+                (Some([kp.xy.x, kp.xy.y]), [kp.sigma.x, kp.sigma.y])
+            }
+            _ => (None, [DEFAULT_SIGMA_PX; 2]),
+        })
+        .unzip();
+    ViewKeypoints { keypoints, sigma }
 }
 
 /// The 3D stage's clip from the 2D results.
@@ -370,17 +436,7 @@ pub fn take_clip(
         .map(|frame| {
             frame
                 .iter()
-                .map(|view| {
-                    let (keypoints, sigma) = (0..joints.len())
-                        .map(|k| match view.as_ref().and_then(|v| v.get(k)) {
-                            Some(kp) if kp.score.is_none_or(|s| s >= KEYPOINT_SCORE) => {
-                                (Some([kp.xy.x, kp.xy.y]), [kp.sigma.x, kp.sigma.y])
-                            }
-                            _ => (None, [DEFAULT_SIGMA_PX; 2]),
-                        })
-                        .unzip();
-                    ViewKeypoints { keypoints, sigma }
-                })
+                .map(|view| solve_keypoints(view.as_deref(), joints.len()))
                 .collect()
         })
         .collect();
@@ -394,19 +450,25 @@ pub fn take_clip(
     })
 }
 
-/// Solves the whole take and writes its files in `formats` into `out_dir`.
-#[allow(clippy::too_many_arguments)]
+/// Where and how a take's files are written.
+pub struct TakeFiles<'a> {
+    pub out_dir: &'a Path,
+    /// File stem.
+    pub name: &'a str,
+    pub axes: TrcAxes,
+    pub formats: &'a [OutputFormat],
+    pub frame_rate: f64,
+}
+
+/// Solves the whole take and writes its files.
 pub async fn solve_and_write(
     pipeline: &Pipeline,
     specs: &[CameraSpec],
     blazepose: &BlazePose,
     frames_2d: Vec<Frame2d>,
     options: &TriangulateOptions,
-    frame_rate: f64,
-    out_dir: &Path,
-    name: &str,
-    axes: TrcAxes,
-    formats: &[OutputFormat],
+    files: &TakeFiles<'_>,
+    sync: Option<SyncReport>,
     mut timing_s: std::collections::BTreeMap<String, f64>,
 ) -> Result<(TakeOutput, Written), TakeError> {
     let started = Instant::now();
@@ -421,7 +483,7 @@ pub async fn solve_and_write(
         units: clip.units.clone(),
         method: options.method,
         cameras: clip.cameras.iter().map(|c| c.name().to_string()).collect(),
-        frame_rate,
+        frame_rate: files.frame_rate,
         keypoints2d: frames_2d
             .iter()
             .map(|frame| {
@@ -455,9 +517,17 @@ pub async fn solve_and_write(
             .collect(),
         rig_health: solved.health,
         frames: solved.frames,
+        sync,
         timing_s,
     };
-    let written = write_outputs(&output, specs, out_dir, name, axes, formats)?;
+    let written = write_outputs(
+        &output,
+        specs,
+        files.out_dir,
+        files.name,
+        files.axes,
+        files.formats,
+    )?;
     Ok((output, written))
 }
 

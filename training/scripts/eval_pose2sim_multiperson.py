@@ -1,0 +1,268 @@
+#!/usr/bin/env python3
+"""Several people, images in: Pose2Sim's multi-person take (4 cameras, 100 frames,
+two participants, bystanders; BSD-3-Clause) through the Rust pipeline.
+
+1. ``upose3d run --max-persons 4 --sync auto`` on the four mp4 files (one command):
+   the offsets found, and per 3D person its frames, median reprojection error and
+   bone-length stability (std / mean of thigh, shank, upper arm, forearm).
+2. The same without ``--sync`` (offsets all zero), for comparison.
+3. ``POST /v1/poses`` with ``options.max_persons = 4`` (multipart JPEG frames, in
+   requests of each of ``--clips`` frames; ids start afresh in every request, so each
+   answer's persons are matched to the run's participants by their 3D position).
+
+A participant is one of the run's tracks found in at least half of the frames. It
+counts as visible in a frame when its 3D (the run's, the nearest frame it was found
+in where it was not) projects at least half of its joints into two or more images;
+"found" is the share of those frames with a 3D person for it.
+
+Usage (after ``scripts/run.sh`` has built the release binary once):
+    .venv/bin/python training/scripts/eval_pose2sim_multiperson.py
+writes ``docs/benchmarks/pose2sim_multiperson.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+sys.path.insert(0, str(HERE))
+
+from upose3d_train import paths  # noqa: E402
+from upose3d_train.serving import Http, start_server  # noqa: E402
+import eval_pose2sim_s00_video as s00v  # noqa: E402
+
+CAMERAS = ["cam01", "cam02", "cam03", "cam04"]
+IMAGE_SIZE = (1088, 1920)
+MIN_TRACK_SHARE = 0.5
+
+
+def person_arrays(frames: list[dict], joints: list[str], id_of) -> dict[int, np.ndarray]:
+    """Per participant key, its 3D per frame (NaN where not found)."""
+    out: dict[int, np.ndarray] = {}
+    for t, frame in enumerate(frames):
+        for person in frame["persons"]:
+            key = id_of(t, person)
+            if key is None:
+                continue
+            X = out.setdefault(key, np.full((len(frames), len(joints), 3), np.nan))
+            for j, p in enumerate(person["keypoints3d"]):
+                if p is not None:
+                    X[t, j] = p
+    return out
+
+
+def reprojection(frames: list[dict], id_of) -> dict[int, list[float]]:
+    out: dict[int, list[float]] = {}
+    for t, frame in enumerate(frames):
+        for person in frame["persons"]:
+            key = id_of(t, person)
+            if key is not None:
+                out.setdefault(key, []).extend(e for e in person["reprojection_error_px"] if e is not None)
+    return out
+
+
+def bones(X: np.ndarray, joints: list[str]) -> dict:
+    report = {}
+    for bone, (a, b) in s00v.BONES.items():
+        L = np.linalg.norm(X[:, joints.index(a)] - X[:, joints.index(b)], axis=1)
+        L = L[np.isfinite(L)]
+        report[bone] = {"frames": int(L.size), "mean_mm": float(L.mean()) if L.size else None,
+                        "std_over_mean": float(L.std() / L.mean()) if L.size else None}
+    return report
+
+
+def held(X: np.ndarray) -> np.ndarray:
+    """Each frame's 3D, or the nearest frame's where it was not found."""
+    found = np.where(np.isfinite(X[..., 0]).any(axis=1))[0]
+    out = X.copy()
+    for t in range(len(X)):
+        if t not in found and found.size:
+            out[t] = X[found[np.argmin(np.abs(found - t))]]
+    return out
+
+
+def project(camera: dict, points: np.ndarray) -> np.ndarray:
+    """Pinhole projection (distortion ignored: a visibility test only)."""
+    R = np.asarray(camera["R"], float) if "R" in camera else cv_rodrigues(np.asarray(camera["rvec"], float))
+    t = np.asarray(camera["t"], float)
+    K = np.asarray(camera["K"], float)
+    Xc = points @ R.T + t
+    uv = Xc @ K.T
+    with np.errstate(invalid="ignore", divide="ignore"):
+        px = uv[:, :2] / uv[:, 2:3]
+    px[Xc[:, 2] <= 0] = np.nan
+    return px
+
+
+def cv_rodrigues(r: np.ndarray) -> np.ndarray:
+    theta = np.linalg.norm(r)
+    if theta < 1e-12:
+        return np.eye(3)
+    k = r / theta
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(theta) * Kx + (1 - np.cos(theta)) * Kx @ Kx
+
+
+def visible_frames(X: np.ndarray, cameras: list[dict]) -> np.ndarray:
+    H = held(X)
+    seen = np.zeros(len(X), dtype=int)
+    for camera in cameras:
+        w, h = camera["width"], camera["height"]
+        for t in range(len(X)):
+            pts = H[t][np.isfinite(H[t][:, 0])]
+            if not len(pts):
+                continue
+            px = project(camera, pts)
+            inside = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+            seen[t] += int(inside.mean() >= 0.5)
+    return seen >= 2
+
+
+def participants_report(frames, joints, id_of, cameras, visible) -> dict:
+    X = person_arrays(frames, joints, id_of)
+    errors = reprojection(frames, id_of)
+    out = {}
+    for key, vis in visible.items():
+        found = np.isfinite(X[key][..., 0]).any(axis=1) if key in X else np.zeros(len(frames), bool)
+        e = errors.get(key, [])
+        out[str(key)] = {
+            "visible_frames": int(vis.sum()),
+            "found_in_visible": int((found & vis).sum()),
+            "found_percent": float(100 * (found & vis).sum() / max(vis.sum(), 1)),
+            "median_reprojection_error_px": float(np.median(e)) if e else None,
+            "mean_reprojection_error_px": float(np.mean(e)) if e else None,
+            "bone_length_stability": bones(X[key], joints) if key in X else None,
+        }
+    return out
+
+
+def poses_pass(http, jpegs, T, clip, joints, nearest, cameras, visible) -> dict:
+    """The take through ``/v1/poses`` in requests of ``clip`` frames."""
+    frames, timings, warnings = [], [], []
+    for first in range(0, T, clip):
+        rng = range(first, min(T, first + clip))
+        metadata = {"rig": "demo", "options": {"method": "mle", "max_persons": 4},
+                    "frames": [{"views": [{"camera": c} for c in CAMERAS]} for _ in rng]}
+        parts = [(f"{i}:{c}", jpegs[v][t].read_bytes()) for i, t in enumerate(rng) for v, c in enumerate(CAMERAS)]
+        body, ctype = s00v.multipart(metadata, parts)
+        status, doc, _, ms = http.call("POST", "/v1/poses", body, ctype)
+        assert status == 200, doc
+        frames += doc["frames"]
+        timings.append({"client_ms": ms, **doc["timing_ms"]})
+        warnings += doc.get("warnings", [])
+    return {
+        "request": f"multipart, {clip} frames x 4 JPEG views per request, options.max_persons 4; ids start "
+                   "afresh per request (no session), persons matched to the participants by 3D position "
+                   "(frames as they come: no synchronization)",
+        "requests": len(timings),
+        "distinct_ids_per_request": [len({p["id"] for f in frames[i:i + clip] for p in f["persons"]})
+                                     for i in range(0, T, clip)],
+        "mean_timing_ms_per_request": {k: float(np.mean([t[k] for t in timings if k in t])) for k in timings[0]},
+        "distinct_warnings": sorted(set(warnings))[:20],
+        "participants": participants_report(frames, joints, nearest, cameras, visible),
+    }
+
+
+def run_take(binary: Path, videos: Path, calib: Path, out: Path, extra: list[str]) -> tuple[dict, str, float]:
+    cmd = [str(binary), "run", "--input", str(videos), "--calibration", str(calib), "--out", str(out),
+           "--name", "take", "--method", "mle", "--formats", "json,trc", "--max-persons", "4", *extra]
+    started = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=paths.REPO_ROOT)
+    wall = time.perf_counter() - started
+    if proc.returncode != 0:
+        raise SystemExit(proc.stderr)
+    lines = [l for l in proc.stderr.replace("\r", "\n").splitlines() if l.strip() and "2D [" not in l]
+    return json.loads((out / "take.json").read_text()), "\n".join(lines), wall
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=paths.shared_dir() / "data" / "video" / "pose2sim-multiperson")
+    ap.add_argument("--binary", type=Path, default=paths.REPO_ROOT / "target" / "release" / "upose3d")
+    ap.add_argument("--models", type=Path, default=paths.REPO_ROOT / "models")
+    ap.add_argument("--clips", default="25,45", help="frames per /v1/poses request, one pass each (45 frames of 4 views of 1088 x 1920 are under the 400 M pixel limit)")
+    ap.add_argument("--out", type=Path, default=paths.REPO_ROOT / "docs" / "benchmarks" / "pose2sim_multiperson.json")
+    args = ap.parse_args()
+    videos, calib = args.data / "videos", args.data / "calibration" / "Calib.qca.txt"
+    report: dict = {"data": "Pose2Sim multi-person demo, 4 cameras, 100 frames, 60 fps (BSD-3-Clause)",
+                    "method": "mle", "definitions": __doc__.split("\n\n")[2].replace("\n", " ")}
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        run, log, wall = run_take(args.binary, videos, calib, tmp / "sync", ["--sync", "auto"])
+        plain, plain_log, plain_wall = run_take(args.binary, videos, calib, tmp / "plain", [])
+        T, joints = len(run["frames"]), run["joints"]
+        proc, base, _, _ = start_server(args.binary, args.models, tmp / "data", rayon_threads=2)
+        try:
+            http = Http(base, timeout=900)
+            for _ in range(600):
+                if http.call("GET", "/health/ready", ctype=None)[0] == 200:
+                    break
+                time.sleep(0.1)
+            status, doc, _, _ = http.call("PUT", "/v1/rigs/demo?format=qualisys", calib.read_bytes(), "text/xml")
+            assert status in (200, 201), doc
+            status, rig, _, _ = http.call("GET", "/v1/rigs/demo", ctype=None)
+            cameras = rig["cameras"]
+            # Participants: the synchronized run's long tracks.
+            participants = [t["id"] for t in run["tracks"] if t["frames"] >= MIN_TRACK_SHARE * T]
+            by_id = person_arrays(run["frames"], joints, lambda t, p: p["id"])
+            visible = {pid: visible_frames(by_id[pid], cameras) for pid in participants}
+
+            def run_id(t, person):
+                return person["id"] if person["id"] in participants else None
+
+            report["upose3d_run_sync_auto"] = {
+                "command": "upose3d run --input <take>/videos --calibration <take>/calibration/Calib.qca.txt "
+                           "--method mle --max-persons 4 --sync auto",
+                "wall_seconds": wall, "timing_s": run["timing_s"], "log": log.splitlines(),
+                "sync": run.get("sync"),
+                "tracks": run["tracks"],
+                "participants": participants_report(run["frames"], joints, run_id, cameras, visible),
+            }
+            # The unsynchronized run's persons matched to the participants by 3D centre.
+            centres = {pid: np.nanmedian(held(by_id[pid]), axis=1) for pid in participants}
+
+            def nearest(t, person):
+                pts = np.array([p for p in person["keypoints3d"] if p is not None], float)
+                if not len(pts):
+                    return None
+                c = np.median(pts, axis=0)
+                d = {pid: np.linalg.norm(c - centres[pid][t]) for pid in participants}
+                best = min(d, key=d.get)
+                return best if d[best] < 500.0 else None
+
+            report["matching"] = "an answer's person is the participant whose median joint lies within 500 mm of its own median joint"
+            report["upose3d_run_no_sync"] = {
+                "wall_seconds": plain_wall, "log": plain_log.splitlines(), "tracks": plain["tracks"],
+                "participants": participants_report(plain["frames"], joints, nearest, cameras, visible),
+            }
+            jpegs = [s00v.extract_jpegs(videos / f"{c}.mp4", tmp / "jpeg" / c, None) for c in CAMERAS]
+            for clip in [int(c) for c in args.clips.split(",")]:
+                report[f"v1_poses_clip{clip}"] = poses_pass(http, jpegs, T, clip, joints, nearest, cameras, visible)
+        finally:
+            proc.terminate()
+            proc.wait(timeout=30)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=1) + "\n")
+    for key in [k for k in report if k.startswith(("upose3d_run", "v1_poses"))]:
+        for pid, p in report[key]["participants"].items():
+            b = p["bone_length_stability"] or {}
+            worst = max((v["std_over_mean"] for v in b.values() if v["std_over_mean"] is not None), default=None)
+            print(f"{key:24s} participant {pid}: found {p['found_in_visible']}/{p['visible_frames']} "
+                  f"({p['found_percent']:.1f} %), median reprojection {p['median_reprojection_error_px']:.1f} px, "
+                  f"worst bone std/mean {worst:.3f}")
+    print("offsets:", [(o["camera"], o["offset"], o.get("confidence")) for o in report["upose3d_run_sync_auto"]["sync"]["offsets"]])
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
