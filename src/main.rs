@@ -576,7 +576,7 @@ fn auto_offsets(
     let keypoints = upose3d::pipeline::map_persons(&take_2d.frames, |p| {
         take::solve_keypoints(Some(p), p.len()).keypoints
     });
-    Ok(upose3d::sync::Synchronizer::new(cameras, &keypoints, max_offset).offsets()?)
+    Ok(upose3d::sync::Synchronizer::new(cameras, &keypoints, max_offset).offsets())
 }
 
 fn print_offsets(report: &upose3d::sync::SyncReport) {

@@ -29,8 +29,6 @@ pub const MIN_FRAMES: usize = 10;
 pub enum SyncError {
     #[error("offsets: {given} given for {cameras} cameras")]
     CameraCount { given: usize, cameras: usize },
-    #[error("camera `{camera}`: no frames share enough keypoints with the other cameras at any offset within ±{max_offset}")]
-    NoOverlap { camera: String, max_offset: usize },
 }
 
 /// One camera's offset: its frame `f + offset` shows the take's frame `f`.
@@ -38,7 +36,9 @@ pub enum SyncError {
 pub struct CameraOffset {
     pub camera: String,
     pub offset: i64,
-    /// The median epipolar distance, px, of this camera's pairs at the offsets found.
+    /// The median epipolar distance, px, of this camera's pairs at the offsets
+    /// found; `None` when it shares too few keypoints with the other cameras at
+    /// any offset (its offset then stays 0).
     pub cost_px: Option<f64>,
     /// `1 − cost / typical cost`, the typical cost being the median over every
     /// offset searched (the others fixed): near 0 when any offset fits about as
@@ -196,18 +196,13 @@ impl<'a> Synchronizer<'a> {
     }
 
     /// The offsets of every camera, camera 0 the reference (offset 0).
-    pub fn offsets(&self) -> Result<SyncReport, SyncError> {
+    pub fn offsets(&self) -> SyncReport {
         let cameras = self.cameras.len();
         let max = self.max_offset as i64;
         let mut offsets = vec![0i64; cameras];
         // Start: each camera's best lag against the reference.
-        for (c, offset) in offsets.iter_mut().enumerate().skip(1) {
-            let pair = self
-                .pairs
-                .iter()
-                .find(|p| p.a == 0 && p.b == c)
-                .expect("every pair is built");
-            *offset = best_lag(&pair.costs, max).unwrap_or(0);
+        for pair in self.pairs.iter().filter(|p| p.a == 0) {
+            offsets[pair.b] = best_lag(&pair.costs, max).unwrap_or(0);
         }
         // Coordinate descent on the sum over all pairs.
         for _ in 0..cameras * 4 {
@@ -234,12 +229,6 @@ impl<'a> Synchronizer<'a> {
         let mut report = Vec::with_capacity(cameras);
         for (c, camera) in self.cameras.iter().enumerate() {
             let cost = self.camera_cost(&offsets, c);
-            if cost.is_none() && cameras > 1 {
-                return Err(SyncError::NoOverlap {
-                    camera: camera.name().to_string(),
-                    max_offset: self.max_offset,
-                });
-            }
             let confidence = (c > 0)
                 .then(|| self.typical_cost(&offsets, c))
                 .flatten()
@@ -255,10 +244,10 @@ impl<'a> Synchronizer<'a> {
                 confidence,
             });
         }
-        Ok(SyncReport {
+        SyncReport {
             mode: "auto",
             offsets: report,
-        })
+        }
     }
 
     /// The median cost of `camera` over every offset searched, the others fixed.
@@ -431,9 +420,7 @@ mod tests {
         // Camera c's frame f shows the instant f - shift: offset = shift.
         let shifts = [0, 3, -2, 5];
         let frames = take(&cameras, &shifts, 80);
-        let report = Synchronizer::new(&cameras, &frames, 10)
-            .offsets()
-            .expect("offsets");
+        let report = Synchronizer::new(&cameras, &frames, 10).offsets();
         assert_eq!(report.frame_offsets(), vec![0, 3, -2, 5]);
         for offset in &report.offsets[1..] {
             assert!(offset.confidence.is_some_and(|c| c > 0.5), "{offset:?}");
@@ -445,10 +432,21 @@ mod tests {
     fn a_synchronized_take_gets_zero_offsets() {
         let cameras = ring(4);
         let frames = take(&cameras, &[0, 0, 0, 0], 60);
-        let report = Synchronizer::new(&cameras, &frames, 10)
-            .offsets()
-            .expect("offsets");
+        let report = Synchronizer::new(&cameras, &frames, 10).offsets();
         assert_eq!(report.frame_offsets(), vec![0; 4]);
+    }
+
+    #[test]
+    fn a_camera_that_sees_nobody_keeps_offset_zero_without_a_cost() {
+        let cameras = ring(4);
+        let mut frames = take(&cameras, &[0, 3, 0, 0], 40);
+        for frame in &mut frames {
+            frame[2].clear();
+        }
+        let report = Synchronizer::new(&cameras, &frames, 10).offsets();
+        assert_eq!(report.frame_offsets(), vec![0, 3, 0, 0]);
+        assert_eq!(report.offsets[2].cost_px, None);
+        assert_eq!(report.offsets[2].confidence, None);
     }
 
     #[test]
