@@ -311,6 +311,7 @@ fn read_calibration(
 /// A take folder's 2D: every camera matched to its video or image folder, BlazePose
 /// with tracking over every frame, the mirror check; the frame rate (`fps`, else the
 /// first video's, else 30); the stage's seconds in `timing_s`.
+#[allow(clippy::too_many_arguments)]
 async fn estimate_take_folder(
     input: &std::path::Path,
     specs: &[upose3d::camera::CameraSpec],
@@ -414,7 +415,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     }
     let cameras = cameras_from_specs(&specs)?;
     let manual_offsets = parse_offsets(&args.offsets, &cameras)?;
-    let (blazepose, take_2d, frame_rate) = estimate_take_folder(
+    let (blazepose, mut take_2d, frame_rate) = estimate_take_folder(
         &args.input,
         &specs,
         &pipeline,
@@ -433,22 +434,12 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         }
         (SyncMode::None, None) => None,
     };
-    let frames_2d = match &sync {
-        Some(report) => {
-            print_offsets(report);
-            timing_s.insert("sync".into(), sync_started.elapsed().as_secs_f64());
-            upose3d::sync::apply_offsets(
-                take_2d.frames.clone(),
-                &report.frame_offsets(),
-                &Vec::new(),
-            )
-        }
-        None => take_2d.frames.clone(),
-    };
-    let take_2d = take::Take2d {
-        frames: frames_2d,
-        mirrored_views: take_2d.mirrored_views,
-    };
+    if let Some(report) = &sync {
+        print_offsets(report);
+        timing_s.insert("sync".into(), sync_started.elapsed().as_secs_f64());
+        let frames = std::mem::take(&mut take_2d.frames);
+        take_2d.frames = upose3d::sync::apply_offsets(frames, &report.frame_offsets(), &Vec::new());
+    }
 
     let name = args.name.clone().unwrap_or_else(|| {
         args.input

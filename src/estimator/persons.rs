@@ -42,16 +42,11 @@ impl PersonsTracker {
         &self.rois
     }
 
-    /// Takes this frame's poses, one list per view (`None`: no image, nothing tracked).
-    pub fn update<'a>(&mut self, poses: impl IntoIterator<Item = Option<&'a [PersonPose]>>) {
+    /// Takes this frame's poses, one list per view (empty: nothing tracked).
+    pub fn update(&mut self, poses: &[Vec<PersonPose>]) {
         self.rois = poses
-            .into_iter()
-            .map(|view| {
-                view.unwrap_or_default()
-                    .iter()
-                    .filter_map(|p| p.next_roi)
-                    .collect()
-            })
+            .iter()
+            .map(|view| view.iter().filter_map(|p| p.next_roi).collect())
             .collect();
     }
 }

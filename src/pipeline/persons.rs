@@ -8,6 +8,7 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+use nalgebra::Vector2;
 use rayon::prelude::*;
 
 use super::clip::{
@@ -20,8 +21,6 @@ use super::{Pipeline, StageTimes};
 use crate::associate::{
     AssociationParams, Associator, Tracker, TrackerParams, Unmatched, DEFAULT_MIN_COMMON_JOINTS,
 };
-use nalgebra::Vector2;
-
 use crate::camera::{Camera, CameraSpec};
 use crate::estimator::{Keypoint2d, MirrorCheck};
 use crate::schema::{
@@ -187,22 +186,23 @@ fn validate_person_sizes(request: &TriangulateRequest) -> Result<(), PipelineErr
     let mut persons = 0;
     let mut pairs = 0;
     for (f, frame) in request.frames.iter().enumerate() {
-        for (v, view) in frame.views.iter().enumerate() {
-            let count = view.persons.as_ref().map_or(1, Vec::len);
-            if count > MAX_PERSONS_PER_VIEW {
-                return Err(PipelineError::too_large_at(
-                    format!("frames[{f}].views[{v}].persons"),
-                    format!("{count} persons; at most {MAX_PERSONS_PER_VIEW} per view"),
-                ));
-            }
-            persons += count;
+        let counts: Vec<usize> = frame
+            .views
+            .iter()
+            .map(|view| view.persons.as_ref().map_or(1, Vec::len))
+            .collect();
+        if let Some((v, &count)) = counts
+            .iter()
+            .enumerate()
+            .find(|(_, &n)| n > MAX_PERSONS_PER_VIEW)
+        {
+            return Err(PipelineError::too_large_at(
+                format!("frames[{f}].views[{v}].persons"),
+                format!("{count} persons; at most {MAX_PERSONS_PER_VIEW} per view"),
+            ));
         }
-        pairs += pairs_across_views(
-            frame
-                .views
-                .iter()
-                .map(|view| view.persons.as_ref().map_or(1, Vec::len)),
-        );
+        persons += counts.iter().sum::<usize>();
+        pairs += pairs_across_views(counts.into_iter());
     }
     if pairs > MAX_ASSOCIATION_PAIRS {
         return Err(too_many_pairs(pairs));

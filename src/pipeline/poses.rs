@@ -27,6 +27,8 @@ pub(super) struct PreparedPoses {
     pub options: PosesOptions,
     pub keypoint_threshold: f64,
     pub pose_threshold: f64,
+    /// `options.max_persons`, checked (1 to [`MAX_PERSONS_PER_VIEW`]).
+    pub max_persons: usize,
     pub stack: Stack2d,
     pub plan: PosePlan,
     pub warnings: Vec<String>,
@@ -34,6 +36,17 @@ pub(super) struct PreparedPoses {
 
 /// Default `keypoint_score_threshold`.
 pub const DEFAULT_KEYPOINT_SCORE: f64 = 0.3;
+
+/// `options.max_persons`, checked (default 1).
+fn max_persons(value: Option<usize>) -> Result<usize, PipelineError> {
+    match value.unwrap_or(1) {
+        n @ 1..=MAX_PERSONS_PER_VIEW => Ok(n),
+        n => Err(PipelineError::invalid(
+            "options.max_persons",
+            format!("{n}: must be 1 to {MAX_PERSONS_PER_VIEW}"),
+        )),
+    }
+}
 
 fn threshold(value: Option<f64>, default: f64, field: &str) -> Result<f64, PipelineError> {
     match value {
@@ -120,12 +133,7 @@ impl Pipeline {
             "options.pose_score_threshold",
         )?;
         validate_min_views(options.min_views)?;
-        if options.max_persons == Some(0) {
-            return Err(PipelineError::invalid(
-                "options.max_persons",
-                format!("0: must be 1 to {MAX_PERSONS_PER_VIEW}"),
-            ));
-        }
+        let max_persons = max_persons(options.max_persons)?;
         self.check_window(&options)?;
         let stack = self.stack_for(&options)?;
         let mut plan = plan(input, stack.joints())?;
@@ -137,6 +145,7 @@ impl Pipeline {
             options,
             keypoint_threshold,
             pose_threshold,
+            max_persons,
             stack,
             plan,
             warnings,
@@ -157,6 +166,7 @@ impl Pipeline {
             stack,
             plan,
             mut warnings,
+            ..
         } = self.prepare_poses(input)?;
         let mut stages = StageTimes::default();
         let (poses, times) = estimate_2d(&stack, &plan, &mut warnings).await?;

@@ -7,7 +7,7 @@
 
 use super::clip::solver_3d;
 use super::error::PipelineError;
-use super::persons::{map_persons, PersonsClip, MAX_PERSONS_PER_VIEW};
+use super::persons::{map_persons, PersonsClip};
 use super::poses::{view_2d_output, PreparedPoses};
 use super::stage2d::{estimate_2d_persons, person_keypoints, Stack2d};
 use super::{Pipeline, StageTimes};
@@ -22,7 +22,6 @@ impl Pipeline {
         &self,
         input: PosesInput,
     ) -> Result<(PosesPersonsResponse, StageTimes), PipelineError> {
-        let max_persons = max_persons(input.options.max_persons)?;
         if input
             .frames
             .iter()
@@ -46,7 +45,7 @@ impl Pipeline {
         };
         let mut stages = StageTimes::default();
         let (poses, times) =
-            estimate_2d_persons(blazepose, &plan, max_persons, &mut warnings).await?;
+            estimate_2d_persons(blazepose, &plan, prepared.max_persons, &mut warnings).await?;
         stages.push("decode", times.decode);
         stages.push("estimator2d", times.estimate);
 
@@ -101,17 +100,6 @@ impl Pipeline {
             timing_ms,
         };
         Ok((response, stages))
-    }
-}
-
-/// `options.max_persons`, checked.
-fn max_persons(value: Option<usize>) -> Result<usize, PipelineError> {
-    match value.unwrap_or(1) {
-        n @ 1..=MAX_PERSONS_PER_VIEW => Ok(n),
-        n => Err(PipelineError::invalid(
-            "options.max_persons",
-            format!("{n}: must be 1 to {MAX_PERSONS_PER_VIEW}"),
-        )),
     }
 }
 

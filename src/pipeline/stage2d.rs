@@ -250,7 +250,7 @@ pub async fn estimate_2d_persons(
         for (&c, persons) in present.iter().zip(poses) {
             by_camera[c] = persons;
         }
-        tracker.update(by_camera.iter().map(|p| Some(p.as_slice())));
+        tracker.update(&by_camera);
         out.push(by_camera);
         times.estimate += started.elapsed();
     }

@@ -391,12 +391,11 @@ mod tests {
             .collect()
     }
 
+    /// Per frame, camera and person, each joint's pixel.
+    type Take = Vec<Vec<Vec<Vec<Option<[f64; 2]>>>>>;
+
     /// `frames` frames of two people, camera `c` recorded `shift[c]` frames late.
-    fn take(
-        cameras: &[Camera],
-        shifts: &[i64],
-        frames: usize,
-    ) -> Vec<Vec<Vec<Vec<Option<[f64; 2]>>>>> {
+    fn take(cameras: &[Camera], shifts: &[i64], frames: usize) -> Take {
         (0..frames)
             .map(|f| {
                 cameras

@@ -370,7 +370,7 @@ pub async fn estimate_take_2d(
                 .estimate_persons(&images, persons_tracker.tracked(), max_persons)
                 .await
                 .map_err(estimator_error)?;
-            persons_tracker.update(poses.iter().map(|p| Some(p.as_slice())));
+            persons_tracker.update(&poses);
             frames.push(
                 poses
                     .into_iter()
@@ -461,6 +461,7 @@ pub struct TakeFiles<'a> {
 }
 
 /// Solves the whole take and writes its files.
+#[allow(clippy::too_many_arguments)]
 pub async fn solve_and_write(
     pipeline: &Pipeline,
     specs: &[CameraSpec],
@@ -556,6 +557,14 @@ struct SkeletonFile<'a> {
     distance_to_solved: &'a FitReport,
 }
 
+/// The error of a file that could not be written.
+fn failed(path: &Path, e: &dyn std::fmt::Display) -> TakeError {
+    TakeError::Output {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
 /// Writes the take's files in `formats` into `out_dir` as `<name>.<ext>`.
 pub fn write_outputs(
     output: &TakeOutput,
@@ -570,10 +579,6 @@ pub fn write_outputs(
         message: e.to_string(),
     })?;
     let path = |ext: &str| out_dir.join(format!("{name}.{ext}"));
-    let failed = |path: &Path, e: &dyn std::fmt::Display| TakeError::Output {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    };
     let save = |path: PathBuf, bytes: Vec<u8>, written: &mut Written| {
         std::fs::write(&path, bytes).map_err(|e| failed(&path, &e))?;
         written.files.push(path);

@@ -4,12 +4,11 @@
 //! and each person gets its own TRC (and C3D) file.
 
 use std::collections::BTreeMap;
-use std::path::Path;
 use std::time::Instant;
 
 use serde::Serialize;
 
-use super::{solve_keypoints, FramePersons2d, TakeError, TakeFiles, Written};
+use super::{failed, solve_keypoints, FramePersons2d, TakeError, TakeFiles, Written};
 use crate::camera::{cameras_from_specs, CameraSpec};
 use crate::export::{write_c3d, write_trc, OutputFormat, Track};
 use crate::pipeline::{map_persons, null_frames, rig_units, PersonsClip, Pipeline};
@@ -151,11 +150,4 @@ pub fn write_persons_outputs(
         }
     }
     Ok(written)
-}
-
-fn failed(path: &Path, e: &dyn std::fmt::Display) -> TakeError {
-    TakeError::Output {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    }
 }

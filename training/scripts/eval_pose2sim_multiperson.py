@@ -180,8 +180,14 @@ def run_take(binary: Path, videos: Path, calib: Path, out: Path, extra: list[str
     wall = time.perf_counter() - started
     if proc.returncode != 0:
         raise SystemExit(proc.stderr)
-    lines = [l for l in proc.stderr.replace("\r", "\n").splitlines() if l.strip() and "2D [" not in l]
+    lines = [portable(l, videos, out) for l in proc.stderr.replace("\r", "\n").splitlines()
+             if l.strip() and "2D [" not in l]
     return json.loads((out / "take.json").read_text()), "\n".join(lines), wall
+
+
+def portable(line: str, videos: Path, out: Path) -> str:
+    """A log line without this machine's paths: ``<take>/videos`` and ``OUT``."""
+    return line.replace(str(videos), "<take>/videos").replace(str(out), "OUT")
 
 
 def main() -> int:
