@@ -252,6 +252,22 @@ struct RunArgs {
     /// Largest offset `--sync auto` searches, frames either way.
     #[arg(long, default_value_t = upose3d::sync::DEFAULT_MAX_OFFSET)]
     max_offset: usize,
+    /// `mle`, `upose3d`: solve each joint's trajectory with an acceleration prior,
+    /// `auto` (its strength from the take) or an sd in rig units per frame²; a
+    /// take longer than one solve runs in overlapping windows of 48 frames.
+    #[arg(long)]
+    acceleration_sd: Option<upose3d::schema::NumberOrAuto>,
+    /// `mle`, `upose3d`: the bone-length prior, `fit` (each bone's median length
+    /// over the frames solved together).
+    #[arg(long, value_enum)]
+    bone_lengths: Option<BoneLengthsArg>,
+}
+
+/// `upose3d run --bone-lengths`.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum BoneLengthsArg {
+    /// Each bone's median length over the frames solved together.
+    Fit,
 }
 
 /// How `upose3d run` synchronizes the cameras.
@@ -449,6 +465,10 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     });
     let options = TriangulateOptions {
         method: args.method,
+        acceleration_sd: args.acceleration_sd,
+        bone_lengths: args.bone_lengths.map(|BoneLengthsArg::Fit| {
+            upose3d::schema::BoneLengths::Fit(upose3d::schema::FitWord::Fit)
+        }),
         ..Default::default()
     };
     let files = take::TakeFiles {

@@ -176,7 +176,9 @@ pub struct TriangulateOptions {
     /// `mle`, `upose3d`: the 3D refinement (default `newton`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub solver: Option<Solver>,
-    /// upose3d: a joint whose largest 3D standard deviation exceeds this (rig units) is null.
+    /// `mle`, `upose3d`: a joint whose largest 3D standard deviation exceeds this
+    /// (rig units) is null. Default 150 mm (`upose3d`: times √ of its compiler's
+    /// `covariance_scale`, on the calibrated covariance).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_sigma_3d: Option<f64>,
     /// `mle`, `upose3d`: solve each joint's trajectory over the request's frames with
@@ -205,6 +207,15 @@ pub struct TriangulateOptions {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schema(value_type = Option<Object>)]
     pub bone_lengths: Option<BoneLengths>,
+    /// `mle`, `upose3d`: the standard deviation per axis (rig units) of a 3D error
+    /// that every view of a joint shares (where the 2D detector puts the joint,
+    /// against the joint the answer is compared to: no reprojection residual shows
+    /// it), added to each joint's covariance; the points are unchanged. Default:
+    /// 30 mm when the request gives no `sigma` and no `scores` anywhere (nothing is
+    /// known of the detector; measured on real detections, README), else 0. The
+    /// response's `placement_sd` says what was added.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub placement_sd: Option<f64>,
 }
 
 /// `options.bone_lengths`.
@@ -399,6 +410,10 @@ pub struct TriangulateResponse {
     /// `sigma_scale: "auto"`: per joint, the factor the clip's residuals put on its sigmas.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sigma_scale: Option<Vec<f64>>,
+    /// The placement sd (rig units) added to every covariance (`options.placement_sd`
+    /// or its default); absent when none was.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub placement_sd: Option<f64>,
     /// Things the server noticed and worked around (never silently).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub warnings: Vec<String>,
@@ -460,6 +475,9 @@ pub struct TrackOutput {
     pub temporal_prior: Option<TemporalPriorOutput>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sigma_scale: Option<Vec<f64>>,
+    /// The placement sd added to this person's covariances, when one was.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub placement_sd: Option<f64>,
 }
 
 /// The response of `/v1/triangulate` when its views list `persons`.
@@ -522,7 +540,9 @@ pub struct PosesOptions {
     /// `mle`, `upose3d`: the 3D refinement (default `newton`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub solver: Option<Solver>,
-    /// upose3d: a joint whose largest 3D standard deviation exceeds this (rig units) is null.
+    /// `mle`, `upose3d`: a joint whose largest 3D standard deviation exceeds this
+    /// (rig units) is null. Default 150 mm (`upose3d`: times √ of its compiler's
+    /// `covariance_scale`, on the calibrated covariance).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_sigma_3d: Option<f64>,
     /// As in `/v1/triangulate`: trajectories over the request's frames with this
@@ -542,6 +562,9 @@ pub struct PosesOptions {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schema(value_type = Option<Object>)]
     pub bone_lengths: Option<BoneLengths>,
+    /// As in `/v1/triangulate` (the 2D estimator gives sigmas: default 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub placement_sd: Option<f64>,
     /// Most people per view (default 1: one person, `PosesResponse`). Above 1
     /// every person found is associated across views and tracked over the
     /// frames, and the answer is a `PosesPersonsResponse` (at most 16).
@@ -570,6 +593,7 @@ impl PosesOptions {
             frame_rate: self.frame_rate,
             sigma_scale: self.sigma_scale,
             bone_lengths: self.bone_lengths.clone(),
+            placement_sd: self.placement_sd,
         }
     }
 }
@@ -682,6 +706,9 @@ pub struct PosesResponse {
     /// `sigma_scale: "auto"`: per joint, the factor the clip's residuals put on its sigmas.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sigma_scale: Option<Vec<f64>>,
+    /// The placement sd added to every covariance, when one was.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub placement_sd: Option<f64>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub warnings: Vec<String>,
     pub timing_ms: BTreeMap<String, f64>,

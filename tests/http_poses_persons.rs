@@ -62,7 +62,9 @@ fn centre(person: &Value) -> [f64; 3] {
             Some([p[0].as_f64()?, p[1].as_f64()?, p[2].as_f64()?])
         })
         .collect();
-    assert!(points.len() >= 20, "{} joints answered", points.len());
+    // Most of the 33: joints whose largest sd exceeds 150 mm (face and hand points
+    // seen by two views at this scale) are null.
+    assert!(points.len() >= 15, "{} joints answered", points.len());
     let n = points.len() as f64;
     std::array::from_fn(|i| points.iter().map(|p| p[i]).sum::<f64>() / n)
 }

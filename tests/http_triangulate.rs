@@ -194,10 +194,18 @@ async fn the_prior_comes_from_the_clip_or_per_second_with_a_frame_rate() {
     );
 }
 
+/// An `mle` request whose answer carries the image branch's own covariance
+/// (`placement_sd` 0: no shared-error term added).
+fn own_covariance_request() -> Value {
+    let mut body = request("mle");
+    body["options"]["placement_sd"] = json!(0.0);
+    body
+}
+
 #[tokio::test]
 async fn sigma_scale_scales_the_covariance_and_auto_reports_its_factors() {
     let server = Server::start();
-    let mut body = request("mle");
+    let mut body = own_covariance_request();
     let (status, plain) = post(&server, &body).await;
     assert_eq!(status, 200, "{plain}");
     assert!(plain.get("sigma_scale").is_none(), "{plain}");
@@ -227,6 +235,91 @@ async fn sigma_scale_scales_the_covariance_and_auto_reports_its_factors() {
     let (status, out) = post(&server, &body).await;
     assert_eq!(status, 422, "{out}");
     assert_eq!(out["error"]["field"], "options.sigma_scale", "{out}");
+}
+
+/// The upper-triangle covariance of joint `k` of frame 0.
+fn covariance_of(body: &Value, k: usize) -> Vec<f64> {
+    body["frames"][0]["covariance"][k]
+        .as_array()
+        .unwrap_or_else(|| panic!("joint {k} has a covariance: {body}"))
+        .iter()
+        .map(|c| c.as_f64().unwrap())
+        .collect()
+}
+
+#[tokio::test]
+async fn placement_sd_adds_a_shared_error_to_the_covariance_by_default_only_without_noise() {
+    let server = Server::start();
+    let mut body = own_covariance_request();
+    let (status, own) = post(&server, &body).await;
+    assert_eq!(status, 200, "{own}");
+    assert!(own.get("placement_sd").is_none(), "{own}");
+    // No sigma, no scores: the default 30 mm, added to the diagonal only.
+    body["options"] = json!({"method": "mle"});
+    let (status, unstated) = post(&server, &body).await;
+    assert_eq!(status, 200, "{unstated}");
+    assert_eq!(unstated["placement_sd"], json!(30.0), "{unstated}");
+    assert_eq!(
+        unstated["frames"][0]["keypoints3d"],
+        own["frames"][0]["keypoints3d"]
+    );
+    for k in 0..3 {
+        let (a, b) = (covariance_of(&own, k), covariance_of(&unstated, k));
+        for (i, (a, b)) in a.iter().zip(&b).enumerate() {
+            let added = if [0, 3, 5].contains(&i) {
+                30.0 * 30.0
+            } else {
+                0.0
+            };
+            assert!(
+                (b - a - added).abs() <= 1e-9 * b.abs().max(1.0),
+                "joint {k}[{i}]: {a} -> {b}"
+            );
+        }
+    }
+    // Scores describe the noise: nothing is added unless asked.
+    for view in body["frames"][0]["views"].as_array_mut().unwrap() {
+        view["scores"] = json!([0.9, 0.9, 0.9]);
+    }
+    let (status, scored) = post(&server, &body).await;
+    assert_eq!(status, 200, "{scored}");
+    assert!(scored.get("placement_sd").is_none(), "{scored}");
+    body["options"]["placement_sd"] = json!(20.0);
+    let (status, asked) = post(&server, &body).await;
+    assert_eq!(status, 200, "{asked}");
+    assert_eq!(asked["placement_sd"], json!(20.0));
+    let (a, b) = (covariance_of(&scored, 0), covariance_of(&asked, 0));
+    assert!((b[0] - a[0] - 400.0).abs() <= 1e-9 * b[0], "{a:?} -> {b:?}");
+    // A rig in metres gets the default in metres.
+    let mut metres = request("mle");
+    for camera in metres["cameras"].as_array_mut().unwrap() {
+        camera["units"] = json!("m");
+        let t = camera["t"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() / 1000.0)
+            .collect::<Vec<_>>();
+        camera["t"] = json!(t);
+    }
+    let (status, out) = post(&server, &metres).await;
+    assert_eq!(status, 200, "{out}");
+    assert!(
+        (out["placement_sd"].as_f64().unwrap() - 0.030).abs() < 1e-12,
+        "{out}"
+    );
+    for (options, why) in [
+        (
+            json!({"method": "dlt", "placement_sd": 10.0}),
+            "no covariance",
+        ),
+        (json!({"method": "mle", "placement_sd": -1.0}), "negative"),
+    ] {
+        body["options"] = options;
+        let (status, out) = post(&server, &body).await;
+        assert_eq!(status, 422, "{why}: {out}");
+        assert_eq!(out["error"]["field"], "options.placement_sd", "{out}");
+    }
 }
 
 #[tokio::test]

@@ -46,6 +46,7 @@ pub async fn triangulate(
         frames: solved.frames,
         temporal_prior: solved.temporal_prior,
         sigma_scale: solved.sigma_scale,
+        placement_sd: solved.placement_sd,
         warnings: solved.warnings,
         timing_ms: timing_ms(&solved.stages, started),
     })

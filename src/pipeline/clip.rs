@@ -6,7 +6,7 @@
 use super::error::PipelineError;
 use crate::camera::{cameras_from_specs, Camera, CameraSpec};
 use crate::density::ResidualModel;
-use crate::schema::{Solver, TriangulateOptions, TriangulateRequest, ViewInput};
+use crate::schema::{PersonInput, Solver, TriangulateOptions, TriangulateRequest, ViewInput};
 use crate::triangulate::mle::{sigma_from_score, Solver3d, ViewKeypoints, DEFAULT_SIGMA_PX};
 use crate::triangulate::{self, weight_from_sigma, ViewObservations};
 
@@ -34,6 +34,9 @@ pub struct Clip {
     /// The image branch's density when the 2D estimator brings its own (an `rle`
     /// model's flow); `None`: the method's default.
     pub image_density: Option<ResidualModel>,
+    /// The request said nothing of its keypoints' noise (no `sigma`, no `scores`):
+    /// every sigma is the 5 px guess, and `placement_sd` has its default.
+    pub noise_unstated: bool,
 }
 
 impl Clip {
@@ -206,6 +209,15 @@ pub fn validate(
         frames,
         solver: solver_3d(request.options.solver),
         image_density: None,
+        noise_unstated: noise_unstated(request),
+    })
+}
+
+/// Whether no view and no person of the request gives `sigma` or `scores`.
+pub fn noise_unstated(request: &TriangulateRequest) -> bool {
+    let person_unstated = |p: &PersonInput| p.sigma.is_none() && p.scores.is_none();
+    request.frames.iter().flat_map(|f| &f.views).all(|v| {
+        v.sigma.is_none() && v.scores.is_none() && v.persons.iter().flatten().all(person_unstated)
     })
 }
 

@@ -24,6 +24,7 @@ mod rig;
 mod solve;
 mod stage2d;
 mod viewer;
+mod windows;
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, OnceLock};
@@ -48,6 +49,7 @@ pub use rig::{clip_health, health_warnings, refine_clip, refine_clip_now, MAX_HE
 pub use solve::{solve_without_compiler, Solved, DEFAULT_MAX_SIGMA_3D_MM, MAX_TEMPORAL_FRAMES};
 pub use stage2d::{relabel_mirrored, Stack2d, PERSON_BOX_GROWTH};
 pub use viewer::{result_page, Images};
+pub use windows::{take_windows, TakeWindow, TAKE_WINDOW_FRAMES, TAKE_WINDOW_OVERLAP};
 
 use crate::compiler::{Compiler, CompilerError};
 use crate::estimator::{BlazePose, EstimatorError, RleEstimator};

@@ -12,8 +12,8 @@ use nalgebra::Vector2;
 use rayon::prelude::*;
 
 use super::clip::{
-    camera_slot, missing_view, person_observations, request_rig, score_threshold, solver_3d,
-    validate_frame_count, Clip, PersonParts, MAX_KEYPOINTS,
+    camera_slot, missing_view, noise_unstated, person_observations, request_rig, score_threshold,
+    solver_3d, validate_frame_count, Clip, PersonParts, MAX_KEYPOINTS,
 };
 use super::error::PipelineError;
 use super::solve::mm_per_unit;
@@ -51,6 +51,11 @@ pub struct PersonsClip {
     /// Relabel each person's views mirrored against its other views (the
     /// images-in paths, as their one-person 2D stage does).
     mirror: Option<MirrorCheck>,
+    /// As `Clip::noise_unstated`: no person gave `sigma` or `scores`.
+    noise_unstated: bool,
+    /// A take: each person's temporal solve runs over windows of the take
+    /// (`Pipeline::solve_take_clip`) instead of refusing long clips.
+    take: bool,
 }
 
 /// The answer of a multi-person request.
@@ -98,7 +103,8 @@ pub fn validate_persons(
         request.joints.clone(),
         frames,
         solver_3d(request.options.solver),
-    ))
+    )
+    .with_noise_unstated(noise_unstated(request)))
 }
 
 impl PersonsClip {
@@ -129,7 +135,23 @@ impl PersonsClip {
             duplicates,
             solver,
             mirror: None,
+            noise_unstated: false,
+            take: false,
         }
+    }
+
+    /// The clip of a recorded take (`upose3d run`): persons tracked longer than
+    /// one temporal solve are solved in windows.
+    pub fn for_take(mut self) -> Self {
+        self.take = true;
+        self
+    }
+
+    /// The clip of a request that said nothing of its keypoints' noise
+    /// (`Clip::noise_unstated`).
+    pub fn with_noise_unstated(mut self, unstated: bool) -> Self {
+        self.noise_unstated = unstated;
+        self
     }
 
     /// A 413 when the frames hold more pairs of 2D persons in different views
@@ -428,6 +450,7 @@ impl PersonsClip {
             frames,
             solver: self.solver,
             image_density: None,
+            noise_unstated: self.noise_unstated,
         };
         (clip, relabelled)
     }
@@ -482,7 +505,11 @@ impl Pipeline {
                     "person {id}: {relabelled} view(s) had mirrored left/right labels and were relabelled"
                 ));
             }
-            let (_, solved) = self.solve_clip(person_clip, options).await?;
+            let (_, solved) = if clip.take {
+                self.solve_take_clip(person_clip, options).await?
+            } else {
+                self.solve_clip(person_clip, options).await?
+            };
             stages.add(&solved.stages);
             for warning in solved.warnings {
                 if !warnings.contains(&warning) {
@@ -507,6 +534,7 @@ impl Pipeline {
                 frames: members_by_frame.len(),
                 temporal_prior: solved.temporal_prior,
                 sigma_scale: solved.sigma_scale,
+                placement_sd: solved.placement_sd,
             });
         }
         Ok((

@@ -175,39 +175,43 @@ impl Pipeline {
 
         let frames = clip_keypoints(&plan, &poses, keypoint_threshold, pose_threshold);
         warn_thin_frames(&plan, &poses, pose_threshold, &mut warnings);
-        let (frames_out, refined, temporal_prior, sigma_scale) = if plan.cameras.len() < MIN_VIEWS {
-            warnings.push(
-                "fewer than 2 cameras with a usable image: 2D results only, 3D is null".into(),
-            );
-            (
-                null_frames(frames.len(), plan.joints.len()),
-                None,
-                None,
-                None,
-            )
-        } else {
-            let clip = Clip {
-                cameras: plan.cameras.clone(),
-                units: plan.units.clone(),
-                joints: plan.joints.clone(),
-                frames,
-                solver: solver_3d(options.solver),
-                image_density: stack.image_density(),
+        let (frames_out, refined, temporal_prior, sigma_scale, placement_sd) =
+            if plan.cameras.len() < MIN_VIEWS {
+                warnings.push(
+                    "fewer than 2 cameras with a usable image: 2D results only, 3D is null".into(),
+                );
+                (
+                    null_frames(frames.len(), plan.joints.len()),
+                    None,
+                    None,
+                    None,
+                    None,
+                )
+            } else {
+                let clip = Clip {
+                    cameras: plan.cameras.clone(),
+                    units: plan.units.clone(),
+                    joints: plan.joints.clone(),
+                    frames,
+                    solver: solver_3d(options.solver),
+                    image_density: stack.image_density(),
+                    noise_unstated: false,
+                };
+                let (_, solved) = self.solve_clip(clip, &options.triangulation()).await?;
+                let Solved {
+                    frames,
+                    refined,
+                    stages: solve_stages,
+                    temporal_prior,
+                    sigma_scale,
+                    placement_sd,
+                    warnings: health_warnings,
+                    ..
+                } = solved;
+                warnings.extend(health_warnings);
+                stages.extend(solve_stages);
+                (frames, refined, temporal_prior, sigma_scale, placement_sd)
             };
-            let (_, solved) = self.solve_clip(clip, &options.triangulation()).await?;
-            let Solved {
-                frames,
-                refined,
-                stages: solve_stages,
-                temporal_prior,
-                sigma_scale,
-                warnings: health_warnings,
-                ..
-            } = solved;
-            warnings.extend(health_warnings);
-            stages.extend(solve_stages);
-            (frames, refined, temporal_prior, sigma_scale)
-        };
         let views_2d = options
             .return_2d
             .then(|| views_2d(&plan, &poses, refined.as_ref(), pose_threshold));
@@ -221,6 +225,7 @@ impl Pipeline {
             views_2d,
             temporal_prior,
             sigma_scale,
+            placement_sd,
             warnings,
             timing_ms,
         };

@@ -23,11 +23,20 @@ use crate::triangulate::mle::{
 };
 use crate::triangulate::{self, noise, RansacParams, TriangulationParams};
 
-/// Default `max_sigma_3d` for `upose3d`, in millimetres (scaled to the rig's units),
-/// on the MLE's own covariance: the test runs on the calibrated covariance against
-/// this times the square root of the compiler's `covariance_scale`, so a default
-/// request keeps the same joints whatever the calibration.
+/// Default `max_sigma_3d` in millimetres (scaled to the rig's units): an `mle` or
+/// `upose3d` joint whose largest standard deviation exceeds it is null (a point
+/// metres off with a metre-wide covariance is no answer). `upose3d` tests its
+/// calibrated covariance against this times the square root of the compiler's
+/// `covariance_scale`, so a default request keeps the same joints whatever the
+/// calibration; the placement sd is added after the test.
 pub const DEFAULT_MAX_SIGMA_3D_MM: f64 = 150.0;
+/// Default `placement_sd` in millimetres (scaled to the rig's units) for requests
+/// that say nothing of their keypoints' noise: the 3D error that the views of a
+/// joint share, on real detections. Fitted on h36m-dev S1, S5, S6 (Stacked
+/// Hourglass, 4 views) so that `mle`'s 95 % ellipsoids hold 95 % of the true
+/// joints (`training/scripts/fit_placement_h36m.py`); checked on S7, S8 and the
+/// other methods (README).
+pub const DEFAULT_PLACEMENT_SD_MM: f64 = 30.0;
 /// Most Newton iterations of a trajectory refinement.
 const TEMPORAL_MAX_ITERATIONS: usize = 30;
 /// Most frames one request may refine as trajectories: the refinement solves a
@@ -38,7 +47,10 @@ pub const MAX_TEMPORAL_FRAMES: usize = 64;
 /// The solver a method runs.
 enum Solve {
     Native(triangulate::Method),
-    Mle(ResidualModel),
+    Mle {
+        model: ResidualModel,
+        max_sigma_3d: Option<f64>,
+    },
     /// Image branch (Student-t) plus the compiler branch.
     Upose3d {
         max_sigma_3d: Option<f64>,
@@ -65,6 +77,8 @@ pub struct Solved {
     pub temporal_prior: Option<TemporalPriorOutput>,
     /// `sigma_scale: "auto"`: the per-joint factor on the image sigmas.
     pub sigma_scale: Option<Vec<f64>>,
+    /// The placement sd added to every covariance, when one was (rig units).
+    pub placement_sd: Option<f64>,
     /// Every camera's health from the clip's keypoints (`rigfit`).
     pub health: Vec<CameraHealth>,
     /// One line per camera judged `off` or `suspect`.
@@ -106,6 +120,7 @@ impl Pipeline {
     ) -> Result<(Clip, Solved), PipelineError> {
         let solve = solver_for(options)?;
         let settings = settings_for(options, &clip)?;
+        let placement_sd = (settings.placement_sd > 0.0).then_some(settings.placement_sd);
         let mut stages = StageTimes::default();
 
         let refined = match solve {
@@ -156,6 +171,7 @@ impl Pipeline {
                 if let Some(bones) = &settings.bones {
                     apply_bone_prior(&clip, bones, &mut out.frames);
                 }
+                add_placement(&mut out.frames, settings.placement_sd);
                 out
             });
             let health_started = Instant::now();
@@ -188,6 +204,7 @@ impl Pipeline {
                 stages,
                 temporal_prior,
                 sigma_scale,
+                placement_sd,
                 warnings: health_warnings(&health),
                 health,
             },
@@ -218,6 +235,8 @@ struct SolveSettings {
     min_views: usize,
     temporal: Option<TemporalParams>,
     sigma_scale: SigmaScale,
+    /// Added to every covariance as `placement_sd² · I` (rig units; 0: nothing).
+    placement_sd: f64,
 }
 
 /// The factor on the image branch's sigmas.
@@ -234,8 +253,52 @@ fn settings_for(options: &TriangulateOptions, clip: &Clip) -> Result<SolveSettin
         min_views: options.min_views.unwrap_or(triangulate::MIN_VIEWS),
         temporal: temporal_for(options, &clip.units, clip.frames.len())?,
         sigma_scale: sigma_scale_for(options)?,
+        placement_sd: placement_sd_for(options, clip)?,
     })
 }
+
+/// `options.placement_sd`, or its default: [`DEFAULT_PLACEMENT_SD_MM`] for a clip
+/// whose request said nothing of its noise, else 0 (`mle`, `upose3d`; the other
+/// methods give no covariance).
+fn placement_sd_for(options: &TriangulateOptions, clip: &Clip) -> Result<f64, PipelineError> {
+    let with_covariance = matches!(options.method, Method::Mle | Method::Upose3d);
+    match options.placement_sd {
+        Some(_) if !with_covariance => Err(PipelineError::invalid(
+            "options.placement_sd",
+            "applies to methods `mle` and `upose3d`",
+        )),
+        Some(sd) if sd.is_finite() && sd >= 0.0 => Ok(sd),
+        Some(_) => Err(PipelineError::invalid(
+            "options.placement_sd",
+            "must be a length >= 0 in the rig's units",
+        )),
+        None if with_covariance && clip.noise_unstated => {
+            Ok(DEFAULT_PLACEMENT_SD_MM / mm_per_unit(&clip.units))
+        }
+        None => Ok(0.0),
+    }
+}
+
+/// Adds `sd² · I` to every covariance of the frames (the shared 3D error of
+/// `options.placement_sd`); points, nulls and everything else are unchanged.
+fn add_placement(frames: &mut [FrameOutput], sd: f64) {
+    if sd <= 0.0 {
+        return;
+    }
+    let variance = sd * sd;
+    for covariance in frames
+        .iter_mut()
+        .flat_map(|f| f.covariance.iter_mut())
+        .flatten()
+    {
+        for diagonal in COVARIANCE_DIAGONAL {
+            covariance[diagonal] += variance;
+        }
+    }
+}
+
+/// The diagonal's places in a covariance's upper triangle `[xx, xy, xz, yy, yz, zz]`.
+const COVARIANCE_DIAGONAL: [usize; 3] = [0, 3, 5];
 
 /// `options.sigma_scale`, or its default 1. (`"auto"` is not the default: on
 /// h36m-dev it moves `mle` 1 % closer to the truth but shrinks the sigmas, as the
@@ -436,15 +499,25 @@ fn run_solver(
                 .collect::<Vec<_>>()
                 .into())
         }
-        Solve::Mle(model) => {
+        Solve::Mle {
+            model,
+            max_sigma_3d,
+        } => {
             let model = clip.image_density.as_ref().unwrap_or(model);
+            let limit = max_sigma_3d.unwrap_or(DEFAULT_MAX_SIGMA_3D_MM / mm_per_unit(&clip.units));
             let (scaled, sigma_scale) = scaled_clip(clip, settings);
             let clip = scaled.as_ref().unwrap_or(clip);
             let (estimates, temporal_prior) = mle_estimates(clip, model, None, settings);
             Ok(SolverOutput {
                 frames: estimates
-                    .iter()
-                    .map(|frame| mle_frame_output(&clip.cameras, frame))
+                    .into_iter()
+                    .map(|frame| {
+                        let credible: Vec<Option<MleEstimate>> = frame
+                            .into_iter()
+                            .map(|e| e.filter(|e| e.covariance.is_none() || within_sigma(e, limit)))
+                            .collect();
+                        mle_frame_output(&clip.cameras, &credible)
+                    })
                     .collect(),
                 temporal_prior,
                 sigma_scale,
@@ -488,6 +561,17 @@ fn run_solver(
     }
 }
 
+/// `options.max_sigma_3d` (`mle`, `upose3d`), checked; `None`: the default.
+fn max_sigma_3d_for(options: &TriangulateOptions) -> Result<Option<f64>, PipelineError> {
+    match options.max_sigma_3d {
+        Some(limit) if !(limit.is_finite() && limit > 0.0) => Err(PipelineError::invalid(
+            "options.max_sigma_3d",
+            "must be a positive length in the rig's units",
+        )),
+        limit => Ok(limit),
+    }
+}
+
 /// The solver for a method, or an error naming the option it cannot serve.
 fn solver_for(options: &TriangulateOptions) -> Result<Solve, PipelineError> {
     match options.method {
@@ -505,21 +589,20 @@ fn solver_for(options: &TriangulateOptions) -> Result<Solve, PipelineError> {
             }
             Ok(Solve::Native(triangulate::Method::Ransac(params)))
         }
-        Method::Mle => Ok(Solve::Mle(match options.density.unwrap_or_default() {
-            Density::Student => ResidualModel::StudentT {
-                dof: DEFAULT_STUDENT_DOF,
+        Method::Mle => Ok(Solve::Mle {
+            model: match options.density.unwrap_or_default() {
+                Density::Student => ResidualModel::StudentT {
+                    dof: DEFAULT_STUDENT_DOF,
+                },
+                Density::Laplace => ResidualModel::Laplace {
+                    scale: RLE_LAPLACE_SCALE,
+                },
+                Density::Gaussian => ResidualModel::Gaussian,
             },
-            Density::Laplace => ResidualModel::Laplace {
-                scale: RLE_LAPLACE_SCALE,
-            },
-            Density::Gaussian => ResidualModel::Gaussian,
-        })),
-        Method::Upose3d => match options.max_sigma_3d {
-            Some(limit) if !(limit.is_finite() && limit > 0.0) => Err(PipelineError::invalid(
-                "options.max_sigma_3d",
-                "must be a positive length in the rig's units",
-            )),
-            max_sigma_3d => Ok(Solve::Upose3d { max_sigma_3d }),
-        },
+            max_sigma_3d: max_sigma_3d_for(options)?,
+        }),
+        Method::Upose3d => Ok(Solve::Upose3d {
+            max_sigma_3d: max_sigma_3d_for(options)?,
+        }),
     }
 }

@@ -447,6 +447,7 @@ pub fn take_clip(
         frames,
         solver,
         image_density: None,
+        noise_unstated: false,
     })
 }
 
@@ -475,7 +476,7 @@ pub async fn solve_and_write(
     let started = Instant::now();
     let clip = take_clip(specs, &blazepose.joints, &frames_2d, Solver3d::Newton)?;
     let (clip, solved) = pipeline
-        .solve_clip(clip, options)
+        .solve_take_clip(clip, options)
         .await
         .map_err(|e| TakeError::Solve(e.to_string()))?;
     timing_s.insert("solve_3d".into(), started.elapsed().as_secs_f64());

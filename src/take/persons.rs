@@ -69,7 +69,8 @@ pub async fn solve_persons_and_write(
     let units = rig_units(specs).map_err(|e| TakeError::Solve(e.to_string()))?;
     let frames = map_persons(&frames_2d, |p| solve_keypoints(Some(p), joints.len()));
     let clip = PersonsClip::new(cameras, units, joints.to_vec(), frames, Solver3d::Newton)
-        .with_mirror_check();
+        .with_mirror_check()
+        .for_take();
     let (clip, solved) = pipeline
         .solve_persons(clip, options)
         .await

@@ -69,6 +69,7 @@ N_VIEWS = 4
 IMAGE_SIZE = 1000
 NULL_ERROR_MM = 1000.0
 CHI2_3DOF_95 = 7.815
+FAR_POINT_MM = 2000.0  # issue 16: no answered joint this far from the truth
 UNDISTORT_TOL_PX = 1e-9
 
 # The 12 limb joints: index in the file's MPII order -> the server's canonical name.
@@ -227,6 +228,8 @@ class Acc:
     def __init__(self):
         self.err_sum = 0.0  # nulls counted as NULL_ERROR_MM
         self.answered_err_sum = 0.0
+        self.answered_err_max = 0.0
+        self.answered_over_2m = 0  # the far-point failure: answered joints over FAR_POINT_MM off
         self.n = 0
         self.nulls = 0
         self.cov_n = 0
@@ -243,8 +246,12 @@ class Acc:
         self.window_mpjpe = []
         self.errors = []
         self.warnings = {}
+        # --dump: per answered joint with a covariance, its error, covariance and subject
+        self.dump_e: list[np.ndarray] = []
+        self.dump_c: list[np.ndarray] = []
+        self.dump_subject: list[np.ndarray] = []
 
-    def add(self, resp: dict, gt: np.ndarray, wall_ms: float):
+    def add(self, resp: dict, gt: np.ndarray, wall_ms: float, subject: int = -1):
         T = gt.shape[0]
         frames = resp["frames"]
         if len(frames) != T:
@@ -264,6 +271,9 @@ class Acc:
         d_all = np.where(present, d, NULL_ERROR_MM)
         self.err_sum += float(d_all.sum())
         self.answered_err_sum += float(d[present].sum())
+        if present.any():
+            self.answered_err_max = max(self.answered_err_max, float(d[present].max()))
+            self.answered_over_2m += int((d[present] > FAR_POINT_MM).sum())
         self.n += d_all.size
         self.nulls += int((~present).sum())
         self.per_joint_sum += d_all.sum(0)
@@ -273,6 +283,9 @@ class Acc:
         if has_cov.any():
             e = (X - gt)[has_cov]
             Cs = C[has_cov]
+            self.dump_e.append(e)
+            self.dump_c.append(Cs)
+            self.dump_subject.append(np.full(len(e), subject, dtype=np.int8))
             for ei, Ci in zip(e, Cs):
                 try:
                     L = np.linalg.cholesky(Ci)
@@ -308,6 +321,8 @@ class Acc:
             "mpjpe_mm": self.err_sum / self.n,
             "null_rate": self.nulls / self.n,
             "mpjpe_answered_mm": self.answered_err_sum / answered if answered else None,
+            "answered_error_max_mm": self.answered_err_max,
+            "answered_over_2m": self.answered_over_2m,
             "window_mpjpe_mm": {
                 "median": float(np.median(self.window_mpjpe)),
                 "p90": float(np.percentile(self.window_mpjpe, 90)),
@@ -334,6 +349,19 @@ class Acc:
 # ---------------------------------------------------------------- main
 
 
+def write_dump(path: Path, accs: dict) -> None:
+    """Per method: errors ``<m>/e`` (N x 3 mm), covariances ``<m>/c`` (N x 3 x 3) and
+    subjects ``<m>/subject`` of the answered joints with a covariance."""
+    arrays = {}
+    for label, acc in accs.items():
+        if acc.dump_e:
+            arrays[f"{label}/e"] = np.concatenate(acc.dump_e)
+            arrays[f"{label}/c"] = np.concatenate(acc.dump_c)
+            arrays[f"{label}/subject"] = np.concatenate(acc.dump_subject)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, **arrays)
+
+
 def git_rev() -> str | None:
     try:
         rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
@@ -358,6 +386,8 @@ def main() -> int:
                     help="send this sigma with every keypoint (default: none, as the benchmark is defined)")
     ap.add_argument("--sigma-scale", default=None,
                     help="options.sigma_scale for mle and upose3d: auto or a number (default: the server's)")
+    ap.add_argument("--placement-sd", type=float, default=None,
+                    help="options.placement_sd (mm) for mle and upose3d (default: the server's, 30 mm without scores)")
     ap.add_argument("--compiler-stride", type=int, default=None, help="the server's --compiler-stride")
     ap.add_argument("--methods", default="dlt,ransac,mle,upose3d,mle+accel,upose3d+accel",
                     help="comma-separated; X+accel runs X once per --acceleration-sd; X+bones adds options.bone_lengths \"fit\"")
@@ -369,6 +399,9 @@ def main() -> int:
     ap.add_argument("--max-windows", type=int, default=None, help="stop after this many windows")
     ap.add_argument("--rayon-threads", type=int, default=1)
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    ap.add_argument("--dump", type=Path, default=None,
+                    help="also write <DUMP>.npz: per method, every answered joint's error, covariance and subject "
+                         "(for fitting the placement sd; stays in the git-ignored cache)")
     args = ap.parse_args()
     if not (0 <= args.offset < args.every):
         ap.error("--offset must be in 0..every-1")
@@ -395,6 +428,10 @@ def main() -> int:
         for _, options in runs:
             if options["method"] in ("mle", "upose3d"):
                 options["sigma_scale"] = value
+    if args.placement_sd is not None:
+        for _, options in runs:
+            if options["method"] in ("mle", "upose3d"):
+                options["placement_sd"] = args.placement_sd
 
     cams_by_subject = {}
     check = {"undistort_max_residual_px": 0.0, "gt_reprojection_median_px": {}, "undistorted_outside_image": 0,
@@ -450,7 +487,7 @@ def main() -> int:
                     continue
                 if doc.get("units") not in (None, "mm"):
                     raise SystemExit(f"answer in {doc.get('units')}, expected mm")
-                accs[label].add(doc, gt, ms)
+                accs[label].add(doc, gt, ms, int(subject[1:]))
             if (wi + 1) % 20 == 0 or wi + 1 == len(windows):
                 el = time.time() - started
                 line = ", ".join(f"{k} {a.err_sum / max(a.n, 1):.1f}" for k, a in accs.items())
@@ -463,6 +500,8 @@ def main() -> int:
     elapsed = time.time() - started
 
     results = {label: accs[label].summary() for label, _ in runs}
+    if args.dump is not None:
+        write_dump(args.dump, accs)
     for ref in ("dlt", "mle"):
         base = results.get(ref, {}).get("mpjpe_mm")
         for r in results.values():

@@ -197,14 +197,17 @@ def main() -> int:
     ap.add_argument("--models", type=Path, default=paths.REPO_ROOT / "models")
     ap.add_argument("--clips", default="25,45", help="frames per /v1/poses request, one pass each (45 frames of 4 views of 1088 x 1920 are under the 400 M pixel limit)")
     ap.add_argument("--out", type=Path, default=paths.REPO_ROOT / "docs" / "benchmarks" / "pose2sim_multiperson.json")
+    ap.add_argument("--run-args", default="",
+                    help="further `upose3d run` arguments for both takes, e.g. \"--acceleration-sd auto --bone-lengths fit\"")
     args = ap.parse_args()
     videos, calib = args.data / "videos", args.data / "calibration" / "Calib.qca.txt"
     report: dict = {"data": "Pose2Sim multi-person demo, 4 cameras, 100 frames, 60 fps (BSD-3-Clause)",
                     "method": "mle", "definitions": __doc__.split("\n\n")[2].replace("\n", " ")}
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        run, log, wall = run_take(args.binary, videos, calib, tmp / "sync", ["--sync", "auto"])
-        plain, plain_log, plain_wall = run_take(args.binary, videos, calib, tmp / "plain", [])
+        run_args = args.run_args.split()
+        run, log, wall = run_take(args.binary, videos, calib, tmp / "sync", ["--sync", "auto", *run_args])
+        plain, plain_log, plain_wall = run_take(args.binary, videos, calib, tmp / "plain", run_args)
         T, joints = len(run["frames"]), run["joints"]
         proc, base, _, _ = start_server(args.binary, args.models, tmp / "data", rayon_threads=2)
         try:
@@ -227,7 +230,7 @@ def main() -> int:
 
             report["upose3d_run_sync_auto"] = {
                 "command": "upose3d run --input <take>/videos --calibration <take>/calibration/Calib.qca.txt "
-                           "--method mle --max-persons 4 --sync auto",
+                           "--method mle --max-persons 4 --sync auto" + "".join(f" {a}" for a in run_args),
                 "wall_seconds": wall, "timing_s": run["timing_s"], "log": log.splitlines(),
                 "sync": run.get("sync"),
                 "tracks": run["tracks"],
@@ -251,7 +254,7 @@ def main() -> int:
                 "participants": participants_report(plain["frames"], joints, nearest, cameras, visible),
             }
             jpegs = [s00v.extract_jpegs(videos / f"{c}.mp4", tmp / "jpeg" / c, None) for c in CAMERAS]
-            for clip in [int(c) for c in args.clips.split(",")]:
+            for clip in [int(c) for c in args.clips.split(",") if c.strip()]:
                 report[f"v1_poses_clip{clip}"] = poses_pass(http, jpegs, T, clip, joints, nearest, cameras, visible)
         finally:
             proc.terminate()

@@ -8,7 +8,10 @@ Writes, once (again only with ``--regenerate``), into ``training/.cache/bench/``
   same input;
 - ``scaling_v1_views{N}.json`` for N in ``--views`` (default 2 3 4 6 8 12 16):
   ``--scaling-samples`` samples each, the same validation motions and corruption mix,
-  a seed per N (``DEFAULT_SEED + N``) so each view count is its own fixed draw.
+  a seed per N (``DEFAULT_SEED + N``) so each view count is its own fixed draw;
+- ``calibration_v1.json``: a separate draw of the main set's kind (seed
+  ``DEFAULT_SEED + CALIBRATION_SEED_OFFSET``), on which the compiler's fusion file is
+  fitted (``upose3d eval --set ... --compiler-covariance-scale K``), never scored.
 
 Every file is ``upose3d-synthetic-bench-v1`` (see ``bench_synthetic.py``): DESIGN.md
 cameras in mm, raw-pixel keypoints with sigma, ground-truth 3D in mm and the
@@ -30,6 +33,8 @@ import bench_synthetic as bench  # noqa: E402
 
 DEFAULT_SCALING_VIEWS = (2, 3, 4, 6, 8, 12, 16)
 DEFAULT_SCALING_SAMPLES = 100
+CALIBRATION_SEED_OFFSET = 7919
+CALIBRATION_NAME = "calibration_v1.json"
 
 
 def scaling_path(directory: Path, views: int) -> Path:
@@ -44,6 +49,8 @@ def main(argv=None) -> int:
     p.add_argument("--regenerate", action="store_true")
     args = p.parse_args(argv)
     jobs = [(args.dir / bench.DEFAULT_BENCH.name, bench.DEFAULT_SEED, bench.DEFAULT_SAMPLES, bench.DEFAULT_VIEWS)]
+    calibration = (args.dir / CALIBRATION_NAME, bench.DEFAULT_SEED + CALIBRATION_SEED_OFFSET, bench.DEFAULT_SAMPLES, bench.DEFAULT_VIEWS)
+    jobs.append(calibration)
     jobs += [(scaling_path(args.dir, n), bench.DEFAULT_SEED + n, args.scaling_samples, n) for n in args.views]
     for path, seed, samples, views in jobs:
         if path.exists() and not args.regenerate:

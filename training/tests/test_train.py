@@ -119,3 +119,26 @@ def test_sigterm_saves_a_checkpoint_and_the_run_resumes(tmp_path, monkeypatch):
     TR.train(cfg, run, resume=True)
     records = [json.loads(line) for line in (run / TR.LOG_NAME).read_text().splitlines()]
     assert records[-1]["event"] == "done" and records[-1]["step"] == 4
+
+
+@requires_mocap
+def test_init_from_starts_a_fresh_run_from_another_runs_weights(tmp_path):
+    """A fine-tune: step 0 with the other run's weights (not a fresh initialization), and
+    a checkpoint of another architecture is refused."""
+    tiny = TR.PRESETS["tiny"]
+    data = dataclasses.replace(tiny.data, val_samples=2, reuse=2, pool_samples=8)
+    cfg = dataclasses.replace(tiny, threads=1, data=data, optim=dataclasses.replace(tiny.optim, steps=2))
+    TR.train(cfg, tmp_path / "base")
+    base = TR.load_checkpoint(tmp_path / "base" / TR.CHECKPOINT_NAME)
+    fine = dataclasses.replace(cfg, seed=cfg.seed + 1, init_from=str(tmp_path / "base" / TR.CHECKPOINT_NAME))
+    model = C.PoseCompiler(fine.model)
+    loaded = TR.initial_weights(fine, model)
+    assert loaded == {"path": fine.init_from, "step": 2}
+    for name, tensor in model.state_dict().items():
+        assert torch.equal(tensor, base["model"][name]), name
+    TR.train(fine, tmp_path / "fine")
+    start = json.loads((tmp_path / "fine" / TR.LOG_NAME).read_text().splitlines()[0])
+    assert start["event"] == "start" and start["step"] == 0 and start["init_from"]["step"] == 2
+    other = dataclasses.replace(fine, model=dataclasses.replace(fine.model, hidden=fine.model.hidden * 2))
+    with pytest.raises(ValueError, match="model configuration differs"):
+        TR.initial_weights(other, C.PoseCompiler(other.model))

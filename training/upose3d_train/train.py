@@ -128,6 +128,9 @@ class TrainConfig:
     log_every: int = 20
     eval_every: int = 250
     checkpoint_minutes: float = 5.0
+    # A fresh run (no checkpoint of its own) starts from this checkpoint's weights, with its
+    # own optimizer and schedule: a fine-tune (path relative to training/, or absolute).
+    init_from: str | None = None
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -470,6 +473,21 @@ def resume_state(checkpoint: Path | None, load, model: torch.nn.Module, optimize
     return state["step"], state["best"], state.get("elapsed_s", 0.0)
 
 
+def initial_weights(cfg: TrainConfig, model: torch.nn.Module) -> dict | None:
+    """Load ``cfg.init_from``'s weights into ``model`` (a fresh fine-tune); what was loaded
+    (path and step), or None without ``init_from``. The architectures must match."""
+    if cfg.init_from is None:
+        return None
+    path = Path(cfg.init_from)
+    if not path.is_absolute():
+        path = paths.TRAINING_DIR / path
+    state = load_checkpoint(path)
+    if CompilerConfig.from_dict(state["config"]["model"]) != cfg.model:
+        raise ValueError(f"init_from {path}: its model configuration differs from this run's")
+    model.load_state_dict(state["model"])
+    return {"path": cfg.init_from, "step": state["step"]}
+
+
 def model_from_checkpoint(path: Path) -> tuple[PoseCompiler, TrainConfig, dict]:
     state = load_checkpoint(path)
     cfg = TrainConfig.from_dict(state["config"])
@@ -507,9 +525,10 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
     optimizer = make_optimizer(model, cfg.optim)
     checkpoint = run_dir / CHECKPOINT_NAME
     step, best, elapsed = resume_state(checkpoint if resume else None, load_checkpoint, model, optimizer)
+    initialized_from = initial_weights(cfg, model) if step == 0 else None
     (run_dir / CONFIG_NAME).write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
     log.write({"event": "start", "step": step, "resumed": bool(resume and step > 0), "parameters": model.num_parameters(),
-               "threads": cfg.threads, "workers": cfg.workers, "time": time.time()})  # fmt: skip
+               "threads": cfg.threads, "workers": cfg.workers, "init_from": initialized_from, "time": time.time()})  # fmt: skip
     val_windows = validation_windows(cfg)
     batches = batch_iterator(cfg, step)
     last_save = time.monotonic()
