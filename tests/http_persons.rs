@@ -59,6 +59,11 @@ async fn two_people_get_two_stable_ids_and_their_own_3d() {
     let (status, body) = post_json(&server, "/v1/triangulate", &request(&cameras, frames)).await;
     assert_eq!(status, 200, "{body}");
     assert_eq!(body["tracks"].as_array().unwrap().len(), 2, "{body}");
+    // Persons sent without sigma or scores: each track's covariances carry the
+    // default placement sd (30 mm).
+    for track in body["tracks"].as_array().unwrap() {
+        assert_eq!(track["placement_sd"], json!(30.0), "{track}");
+    }
     for (f, frame) in body["frames"].as_array().unwrap().iter().enumerate() {
         let persons = frame["persons"].as_array().unwrap();
         assert_eq!(persons.len(), 2, "frame {f}: {frame}");

@@ -230,7 +230,7 @@ def main() -> int:
             "timing_s": run_out["timing_s"],
             "trc_header": trc_text.splitlines()[:3],
             "trc_lines": len(trc_text.splitlines()),
-            "summary_line": proc.stderr.strip().splitlines()[-2] if proc.stderr.strip() else "",
+            "summary_line": next((l for l in reversed(proc.stderr.splitlines()) if "mean reprojection error" in l), ""),
             **summarize(run_out["frames"], run_out["joints"], ref, ref_joints, scale_mm),
         }
         # 2. /v1/poses.
