@@ -26,6 +26,7 @@ pub mod runtime;
 pub mod schema;
 pub mod server;
 pub mod skeleton;
+pub mod stats;
 pub mod sync;
 pub mod take;
 pub mod telemetry;

@@ -218,6 +218,14 @@ pub struct TriangulateOptions {
     pub placement_sd: Option<f64>,
 }
 
+impl TriangulateOptions {
+    /// Whether the options ask for trajectories (an acceleration prior, per frame²
+    /// or per second²).
+    pub fn asks_trajectories(&self) -> bool {
+        self.acceleration_sd.is_some() || self.acceleration_sd_per_s2.is_some()
+    }
+}
+
 /// `options.bone_lengths`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]

@@ -9,6 +9,7 @@
 use nalgebra::{Matrix3, SVector, Vector2, Vector3};
 
 use crate::camera::Camera;
+use crate::stats::median;
 
 /// Person size (undistorted pixels, the diagonal of its keypoints' box) below
 /// which errors are measured against this floor instead.
@@ -214,10 +215,10 @@ pub fn median_distance(
         .zip(b)
         .filter_map(|(p, q)| Some((p.as_ref()? - q.as_ref()?).norm()))
         .collect();
-    if distances.is_empty() || distances.len() < min_shared {
+    if distances.len() < min_shared {
         return None;
     }
-    Some(median(&mut distances))
+    median(&mut distances)
 }
 
 /// The point nearest (least squares) to the rays, if they are not parallel.
@@ -704,17 +705,6 @@ fn lower_quantile(values: &mut [f64], q: f64) -> f64 {
     let rank = ((values.len() - 1) as f64 * q).floor() as usize;
     let (_, value, _) = values.select_nth_unstable_by(rank, f64::total_cmp);
     *value
-}
-
-/// The median of a non-empty list (mean of the middle two for even lengths).
-fn median(values: &mut [f64]) -> f64 {
-    values.sort_by(f64::total_cmp);
-    let n = values.len();
-    if n % 2 == 1 {
-        values[n / 2]
-    } else {
-        0.5 * (values[n / 2 - 1] + values[n / 2])
-    }
 }
 
 #[cfg(test)]

@@ -175,43 +175,35 @@ impl Pipeline {
 
         let frames = clip_keypoints(&plan, &poses, keypoint_threshold, pose_threshold);
         warn_thin_frames(&plan, &poses, pose_threshold, &mut warnings);
-        let (frames_out, refined, temporal_prior, sigma_scale, placement_sd) =
-            if plan.cameras.len() < MIN_VIEWS {
-                warnings.push(
-                    "fewer than 2 cameras with a usable image: 2D results only, 3D is null".into(),
-                );
-                (
-                    null_frames(frames.len(), plan.joints.len()),
-                    None,
-                    None,
-                    None,
-                    None,
-                )
-            } else {
-                let clip = Clip {
-                    cameras: plan.cameras.clone(),
-                    units: plan.units.clone(),
-                    joints: plan.joints.clone(),
-                    frames,
-                    solver: solver_3d(options.solver),
-                    image_density: stack.image_density(),
-                    noise_unstated: false,
-                };
-                let (_, solved) = self.solve_clip(clip, &options.triangulation()).await?;
-                let Solved {
-                    frames,
-                    refined,
-                    stages: solve_stages,
-                    temporal_prior,
-                    sigma_scale,
-                    placement_sd,
-                    warnings: health_warnings,
-                    ..
-                } = solved;
-                warnings.extend(health_warnings);
-                stages.extend(solve_stages);
-                (frames, refined, temporal_prior, sigma_scale, placement_sd)
+        let solved = if plan.cameras.len() < MIN_VIEWS {
+            warnings.push(
+                "fewer than 2 cameras with a usable image: 2D results only, 3D is null".into(),
+            );
+            Solved::without_3d(null_frames(frames.len(), plan.joints.len()))
+        } else {
+            let clip = Clip {
+                cameras: plan.cameras.clone(),
+                units: plan.units.clone(),
+                joints: plan.joints.clone(),
+                frames,
+                solver: solver_3d(options.solver),
+                image_density: stack.image_density(),
+                noise_unstated: false,
             };
+            self.solve_clip(clip, &options.triangulation()).await?.1
+        };
+        let Solved {
+            frames: frames_out,
+            refined,
+            stages: solve_stages,
+            temporal_prior,
+            sigma_scale,
+            placement_sd,
+            warnings: health_warnings,
+            ..
+        } = solved;
+        warnings.extend(health_warnings);
+        stages.extend(solve_stages);
         let views_2d = options
             .return_2d
             .then(|| views_2d(&plan, &poses, refined.as_ref(), pose_threshold));

@@ -85,6 +85,23 @@ pub struct Solved {
     pub warnings: Vec<String>,
 }
 
+impl Solved {
+    /// The answer of a clip that could not be solved (its frames all null):
+    /// nothing refined, timed, estimated or noticed.
+    pub fn without_3d(frames: Vec<FrameOutput>) -> Self {
+        Solved {
+            frames,
+            refined: None,
+            stages: StageTimes::default(),
+            temporal_prior: None,
+            sigma_scale: None,
+            placement_sd: None,
+            health: Vec::new(),
+            warnings: Vec::new(),
+        }
+    }
+}
+
 /// The solver's frames, and what the clip itself said when it was asked.
 struct SolverOutput {
     frames: Vec<FrameOutput>,

@@ -8,7 +8,9 @@ use super::error::PipelineError;
 use super::rig::{clip_health, health_warnings};
 use super::solve::{Solved, MAX_TEMPORAL_FRAMES};
 use super::{Pipeline, StageTimes};
+use crate::rigfit::CameraHealth;
 use crate::schema::{TemporalPriorOutput, TriangulateOptions};
+use crate::stats::median;
 
 /// Frames per window of a long take's temporal solve (within [`MAX_TEMPORAL_FRAMES`]).
 pub const TAKE_WINDOW_FRAMES: usize = 48;
@@ -80,9 +82,7 @@ impl Pipeline {
         clip: Clip,
         options: &TriangulateOptions,
     ) -> Result<(Clip, Solved), PipelineError> {
-        let temporal =
-            options.acceleration_sd.is_some() || options.acceleration_sd_per_s2.is_some();
-        if !temporal || clip.frames.len() <= TAKE_WINDOW_FRAMES {
+        if !options.asks_trajectories() || clip.frames.len() <= TAKE_WINDOW_FRAMES {
             return self.solve_clip(clip, options).await;
         }
         let mut parts = Vec::new();
@@ -100,7 +100,7 @@ impl Pipeline {
 }
 
 /// The take's answer from its windows' answers (each frame from the window that keeps it).
-fn stitched(parts: Vec<(TakeWindow, Solved)>, health: Vec<crate::rigfit::CameraHealth>) -> Solved {
+fn stitched(parts: Vec<(TakeWindow, Solved)>, health: Vec<CameraHealth>) -> Solved {
     let mut frames = Vec::new();
     let mut refined = Some(Vec::new());
     let mut stages = StageTimes::default();
@@ -135,33 +135,24 @@ fn stitched(parts: Vec<(TakeWindow, Solved)>, health: Vec<crate::rigfit::CameraH
 /// Per joint (and for the noise scale), the median over the windows' priors.
 fn median_prior(priors: &[TemporalPriorOutput]) -> Option<TemporalPriorOutput> {
     let first = priors.first()?;
-    let joints = first.acceleration_sd.len();
-    let acceleration_sd = (0..joints)
+    let finite_median = |values: Vec<f64>| {
+        let mut finite: Vec<f64> = values.into_iter().filter(|v| v.is_finite()).collect();
+        median(&mut finite)
+    };
+    let acceleration_sd = (0..first.acceleration_sd.len())
         .map(|j| {
-            median(
+            finite_median(
                 priors
                     .iter()
-                    .filter_map(|p| p.acceleration_sd.get(j).copied().flatten()),
+                    .filter_map(|p| p.acceleration_sd.get(j).copied().flatten())
+                    .collect(),
             )
         })
         .collect();
     Some(TemporalPriorOutput {
-        noise_scale: median(priors.iter().map(|p| p.noise_scale)).unwrap_or(first.noise_scale),
+        noise_scale: finite_median(priors.iter().map(|p| p.noise_scale).collect())
+            .unwrap_or(first.noise_scale),
         acceleration_sd,
-    })
-}
-
-fn median(values: impl Iterator<Item = f64>) -> Option<f64> {
-    let mut values: Vec<f64> = values.filter(|v| v.is_finite()).collect();
-    if values.is_empty() {
-        return None;
-    }
-    values.sort_by(f64::total_cmp);
-    let mid = values.len() / 2;
-    Some(if values.len() % 2 == 1 {
-        values[mid]
-    } else {
-        0.5 * (values[mid - 1] + values[mid])
     })
 }
 

@@ -17,6 +17,7 @@ use thiserror::Error;
 
 use crate::camera::fundamental_matrix;
 use crate::camera::Camera;
+use crate::stats::median;
 
 /// Default largest offset searched, frames either way.
 pub const DEFAULT_MAX_OFFSET: usize = 30;
@@ -260,7 +261,7 @@ impl<'a> Synchronizer<'a> {
                 self.camera_cost(&trial, camera)
             })
             .collect();
-        (!costs.is_empty()).then(|| median(&mut costs))
+        median(&mut costs)
     }
 }
 
@@ -312,7 +313,7 @@ fn lag_cost(
     if per_frame.len() < MIN_FRAMES {
         return None;
     }
-    Some(median(&mut per_frame))
+    median(&mut per_frame)
 }
 
 /// The median symmetric epipolar distance of the joints two persons share, px.
@@ -333,7 +334,10 @@ fn person_distance(
         })
         .filter(|d| d.is_finite())
         .collect();
-    (distances.len() >= MIN_SHARED_JOINTS).then(|| median(&mut distances))
+    if distances.len() < MIN_SHARED_JOINTS {
+        return None;
+    }
+    median(&mut distances)
 }
 
 /// The mean of the distance of `in_a` to the epipolar line of `in_b` and the
@@ -350,15 +354,6 @@ fn symmetric_epipolar_distance(
     let to_a = residual / line_in_a.xy().norm();
     let to_b = residual / line_in_b.xy().norm();
     (to_a + to_b) / 2.0
-}
-
-fn median(values: &mut [f64]) -> f64 {
-    values.sort_by(f64::total_cmp);
-    let n = values.len();
-    match n % 2 {
-        1 => values[n / 2],
-        _ => (values[n / 2 - 1] + values[n / 2]) / 2.0,
-    }
 }
 
 #[cfg(test)]
