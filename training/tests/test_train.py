@@ -142,3 +142,25 @@ def test_init_from_starts_a_fresh_run_from_another_runs_weights(tmp_path):
     other = dataclasses.replace(fine, model=dataclasses.replace(fine.model, hidden=fine.model.hidden * 2))
     with pytest.raises(ValueError, match="model configuration differs"):
         TR.initial_weights(other, C.PoseCompiler(other.model))
+
+
+def test_a_shallower_fine_tune_keeps_the_first_blocks_and_every_other_weight(tmp_path):
+    """init_from a deeper checkpoint: the first point / spatiotemporal blocks and every
+    weight outside the dropped blocks are the checkpoint's; a wider model is refused."""
+    tiny = TR.PRESETS["tiny"]
+    deep_model = dataclasses.replace(tiny.model, point_blocks=2, st_blocks=2)
+    deep = dataclasses.replace(tiny, model=deep_model)
+    deep_compiler = C.PoseCompiler(deep_model)
+    optimizer = torch.optim.AdamW(deep_compiler.parameters())
+    TR.save_checkpoint(tmp_path / "deep.pt", deep_compiler, optimizer, 7, deep, None)
+    shallow = dataclasses.replace(tiny, init_from=str(tmp_path / "deep.pt"))
+    model = C.PoseCompiler(shallow.model)
+    loaded = TR.initial_weights(shallow, model)
+    assert loaded["step"] == 7 and loaded["blocks_from"] == {"point_blocks": 2, "st_blocks": 2}
+    source = deep_compiler.state_dict()
+    for name, tensor in model.state_dict().items():
+        assert torch.equal(tensor, source[name]), name
+    assert any(name not in model.state_dict() for name in source)
+    deeper = dataclasses.replace(shallow, model=dataclasses.replace(tiny.model, point_blocks=3))
+    with pytest.raises(ValueError, match="more than"):
+        TR.initial_weights(deeper, C.PoseCompiler(deeper.model))

@@ -482,10 +482,24 @@ def initial_weights(cfg: TrainConfig, model: torch.nn.Module) -> dict | None:
     if not path.is_absolute():
         path = paths.TRAINING_DIR / path
     state = load_checkpoint(path)
-    if CompilerConfig.from_dict(state["config"]["model"]) != cfg.model:
-        raise ValueError(f"init_from {path}: its model configuration differs from this run's")
-    model.load_state_dict(state["model"])
-    return {"path": cfg.init_from, "step": state["step"]}
+    source = CompilerConfig.from_dict(state["config"]["model"])
+    if source == cfg.model:
+        model.load_state_dict(state["model"])
+        return {"path": cfg.init_from, "step": state["step"]}
+    if not is_shallower(cfg.model, source):
+        raise ValueError(
+            f"init_from {path}: its model configuration differs from this run's in more than "
+            f"the number of point or spatiotemporal blocks (which may only shrink)")
+    model.load_state_dict({key: state["model"][key] for key in model.state_dict()})
+    return {"path": cfg.init_from, "step": state["step"],
+            "blocks_from": {"point_blocks": source.point_blocks, "st_blocks": source.st_blocks}}
+
+
+def is_shallower(model: CompilerConfig, source: CompilerConfig) -> bool:
+    """Whether ``model`` is ``source`` with fewer point or spatiotemporal blocks and nothing
+    else changed: a shallower fine-tune keeps the first blocks and every other weight."""
+    same_otherwise = dataclasses.replace(model, point_blocks=source.point_blocks, st_blocks=source.st_blocks) == source
+    return same_otherwise and model.point_blocks <= source.point_blocks and model.st_blocks <= source.st_blocks
 
 
 def model_from_checkpoint(path: Path) -> tuple[PoseCompiler, TrainConfig, dict]:
