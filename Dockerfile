@@ -23,11 +23,12 @@ USER upose3d
 WORKDIR /var/lib/upose3d
 ENV UPOSE3D_HOST=0.0.0.0 \
     UPOSE3D_PORT=8080 \
+    UPOSE3D_GRPC_PORT=50051 \
     UPOSE3D_MODELS=/opt/upose3d/models \
     UPOSE3D_DATA_DIR=/var/lib/upose3d/data \
     UPOSE3D_ORT_LIB=/usr/local/lib/upose3d/libonnxruntime.so.1.31.1 \
     UPOSE3D_LOG_FORMAT=json
-EXPOSE 8080
+EXPOSE 8080 50051
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
   CMD curl -fsS http://127.0.0.1:8080/health/live || exit 1
 ENTRYPOINT ["/usr/local/bin/upose3d"]

@@ -23,8 +23,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use base64::Engine;
-use common::{repo_root, Server, ServerOptions};
+use common::{image_views, memory_mib, percentile, repo_root, s00_frame_jpegs, Server};
 use serde_json::{json, Value};
 
 /// Samples of a set turned into distinct request bodies.
@@ -135,14 +134,7 @@ fn triangulate_bodies(path: &Path, frames: usize) -> Vec<Vec<u8>> {
 
 /// One `/v1/poses` body: frame 50 of the four S00 cameras (tests/fixtures/blazepose).
 fn poses_body() -> Vec<u8> {
-    let views: Vec<Value> = (1..=4)
-        .map(|c| {
-            let path = repo_root().join(format!("tests/fixtures/blazepose/cam0{c}_f050.jpg"));
-            let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-            json!({"camera": format!("cam_0{c}"),
-                   "image": base64::engine::general_purpose::STANDARD.encode(bytes)})
-        })
-        .collect();
+    let views = image_views(&s00_frame_jpegs());
     serde_json::to_vec(&json!({"rig": RIG, "frames": [{"views": views}]})).expect("serialize")
 }
 
@@ -152,15 +144,6 @@ fn relative(path: &Path) -> String {
         .unwrap_or(path)
         .display()
         .to_string()
-}
-
-fn percentile(sorted: &[f64], q: f64) -> Option<f64> {
-    if sorted.is_empty() {
-        return None;
-    }
-    let position = q * (sorted.len() - 1) as f64;
-    let (lo, hi) = (position.floor() as usize, position.ceil() as usize);
-    Some(sorted[lo] + (sorted[hi] - sorted[lo]) * (position - lo as f64))
 }
 
 /// Runs one scenario to its time or count bound.
@@ -241,14 +224,6 @@ async fn run(server: &Server, scenario: &Scenario, seconds: f64, max_requests: u
     row
 }
 
-/// `VmHWM` / `VmRSS` of a process, MiB.
-fn memory_mib(pid: u32, key: &str) -> Option<f64> {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let line = status.lines().find(|l| l.starts_with(key))?;
-    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib / 1024.0)
-}
-
 fn scenarios(args: &Args) -> Vec<Scenario> {
     let mut out = Vec::new();
     for (views, set) in [(4, &args.set4), (8, &args.set8)] {
@@ -286,16 +261,8 @@ fn scenarios(args: &Args) -> Vec<Scenario> {
 
 fn main() {
     let args = parse_args();
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .expect("runtime");
-    runtime.block_on(async {
-        let server = Server::start_with(ServerOptions {
-            models: Some(repo_root().join("models")),
-            env: vec![("RUST_LOG".into(), "warn,upose3d::server=info".into())],
-            ..Default::default()
-        });
+    common::bench_runtime().block_on(async {
+        let server = common::shipped_quiet_server();
         let ready_after = server.wait_ready().await;
         common::register_s00_rig(&server, RIG).await;
         let pid = server.child.id();

@@ -13,7 +13,7 @@ FUZZ_SECONDS="${FUZZ_SECONDS:-60}"
 CARGO_FUZZ_VERSION="0.13.2"
 TARGETS=("$@")
 if [ ${#TARGETS[@]} -eq 0 ]; then
-    TARGETS=(triangulate_json poses_json poses_multipart image_decode calibration)
+    TARGETS=(triangulate_json poses_json poses_multipart image_decode calibration grpc_messages)
 fi
 
 if ! cargo fuzz --version 2>/dev/null | grep -q "$CARGO_FUZZ_VERSION"; then
@@ -36,6 +36,7 @@ seed() {
 seed triangulate_json docs/examples/triangulate-request.json
 seed poses_json docs/examples/poses-request.json
 seed image_decode fuzz/seeds/*
+seed grpc_messages   # (no seed files: the corpus folder only)
 seed calibration tests/fixtures/calib/*.toml tests/fixtures/calib/*.txt tests/fixtures/calib/*.yml tests/fixtures/calib/*.json
 # A small real multipart body: metadata plus one (tiny) image part.
 mkdir -p fuzz/corpus/poses_multipart
@@ -69,7 +70,10 @@ for target in "${TARGETS[@]}"; do
         -print_final_stats=1 > "$log" 2>&1 || status=$?
     grep -E "stat::number_of_executed_units|stat::peak_rss_mb|ERROR|panicked|SUMMARY" "$log" || true
     if [ "$status" -ne 0 ]; then
-        tail -40 "$log" >&2
+        # The linker's command line is one line of tens of kilobytes: leave it
+        # out so the reason after it (and the disk left) is what shows.
+        grep -v '^  = note:  "cc"' "$log" | cut -c1-2000 | tail -60 >&2
+        df -h . >&2
         echo "fuzz target $target failed (exit $status): see fuzz/artifacts/$target/ and $log" >&2
         exit 1
     fi

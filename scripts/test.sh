@@ -17,6 +17,8 @@ echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== cargo test (library, HTTP and golden-vector tests)"
 cargo test --all-targets --locked --no-fail-fast
+echo "== cargo check of the fuzz targets (they build against the library's API)"
+cargo check --manifest-path fuzz/Cargo.toml --bins --locked
 echo "== pytest (model toolkit)"
 .venv/bin/python -m pytest -q training/tests
 

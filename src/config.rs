@@ -20,6 +20,10 @@ pub struct ServeConfig {
     /// Port to bind (0 picks a free port and logs it).
     #[arg(long, env = "UPOSE3D_PORT", default_value_t = 8080)]
     pub port: u16,
+    /// Port of the gRPC service (`proto/upose3d.proto`) on the same host; unset: no
+    /// gRPC (0 picks a free port and logs it).
+    #[arg(long, env = "UPOSE3D_GRPC_PORT")]
+    pub grpc_port: Option<u16>,
     /// Directory of ONNX models (every `*.onnx` is loaded).
     #[arg(long, env = "UPOSE3D_MODELS", default_value = "models")]
     pub models: PathBuf,
@@ -65,6 +69,12 @@ pub struct ServeConfig {
     /// sizes it is trained on; larger rigs keep its work about linear in the views).
     #[arg(long, env = "UPOSE3D_COMPILER_MAX_SOURCES", value_parser = clap::value_parser!(u64).range(1..))]
     pub compiler_max_sources: Option<u64>,
+    /// Most open sessions (`POST /v1/sessions`); more are answered 429.
+    #[arg(long, env = "UPOSE3D_MAX_SESSIONS", default_value_t = crate::session::DEFAULT_MAX_SESSIONS)]
+    pub max_sessions: usize,
+    /// Seconds a session may stay idle before it is deleted.
+    #[arg(long, env = "UPOSE3D_SESSION_IDLE_S", default_value_t = crate::session::DEFAULT_SESSION_IDLE_S)]
+    pub session_idle_s: u64,
     /// Log format.
     #[arg(long, env = "UPOSE3D_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,
@@ -109,6 +119,13 @@ impl std::fmt::Debug for Secret {
 impl ServeConfig {
     pub fn request_timeout(&self) -> Duration {
         Duration::from_secs_f64(self.request_timeout_s.max(0.001))
+    }
+
+    pub fn session_limits(&self) -> crate::session::SessionLimits {
+        crate::session::SessionLimits {
+            max_sessions: self.max_sessions,
+            idle: Duration::from_secs(self.session_idle_s.max(1)),
+        }
     }
 
     pub fn shutdown_grace(&self) -> Duration {

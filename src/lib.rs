@@ -25,6 +25,7 @@ pub mod rigs;
 pub mod runtime;
 pub mod schema;
 pub mod server;
+pub mod session;
 pub mod skeleton;
 pub mod stats;
 pub mod sync;

@@ -10,6 +10,13 @@ use utoipa::ToSchema;
 
 use crate::camera::CameraSpec;
 
+mod session;
+pub use session::{
+    SessionFrameOutput, SessionFramesRequest, SessionFramesResponse, SessionImageFramesRequest,
+    SessionInfo, SessionOptions, SessionPersonsFrameOutput, SessionPersonsFramesResponse,
+    SessionRequest,
+};
+
 /// How 3D points are computed.
 #[derive(
     Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema, clap::ValueEnum,

@@ -8,10 +8,11 @@ use std::sync::Arc;
 
 use thiserror::Error;
 use tokio::net::TcpListener;
-use tokio::sync::{oneshot, Notify};
+use tokio::sync::{oneshot, watch, Notify};
+use tonic::service::interceptor::InterceptedService;
 
 use crate::api::auth::{ApiKeys, AuthError};
-use crate::api::{self, AppState, Limits, LoadedModels};
+use crate::api::{self, grpc, AppState, Limits, LoadedModels};
 use crate::config::ServeConfig;
 use crate::models::{ModelError, ModelRegistry, RegistryOptions};
 use crate::pipeline::{Models, StageLoadError};
@@ -67,18 +68,20 @@ pub async fn serve(config: ServeConfig) -> Result<(), ServerError> {
             "API keys required (Authorization: Bearer)"
         );
     }
-    let state = Arc::new(AppState::new(limits, rigs).with_auth(keys, config.auth_all));
-    let addr = SocketAddr::new(config.host, config.port);
-    let listener = TcpListener::bind(addr)
-        .await
-        .map_err(|e| ServerError::Bind {
-            addr,
-            message: e.to_string(),
-        })?;
-    let bound = listener.local_addr().map_err(|e| ServerError::Bind {
-        addr,
-        message: e.to_string(),
-    })?;
+    let state = Arc::new(
+        AppState::new(limits, rigs)
+            .with_auth(keys, config.auth_all)
+            .with_sessions(config.session_limits()),
+    );
+    spawn_session_sweeper(Arc::clone(&state));
+    let grpc_listener = match config.grpc_port {
+        Some(port) => Some(bind(SocketAddr::new(config.host, port)).await?),
+        None => None,
+    };
+    let (listener, bound) = bind(SocketAddr::new(config.host, config.port)).await?;
+    if let Some((_, grpc_bound)) = &grpc_listener {
+        tracing::info!(addr = %grpc_bound, "gRPC listening on grpc://{grpc_bound}");
+    }
     tracing::info!(addr = %bound, "upose3d listening on http://{bound}");
 
     let (fatal_tx, fatal_rx) = oneshot::channel::<ServerError>();
@@ -87,8 +90,20 @@ pub async fn serve(config: ServeConfig) -> Result<(), ServerError> {
     let app = api::router(Arc::clone(&state), &config.cors_origins());
     let shutdown_started = Arc::new(Notify::new());
     let (fatal_seen_tx, fatal_seen_rx) = oneshot::channel::<ServerError>();
-    let shutdown = shutdown_trigger(fatal_rx, fatal_seen_tx, Arc::clone(&shutdown_started));
-    let server = axum::serve(listener, app).with_graceful_shutdown(shutdown);
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let trigger = shutdown_trigger(fatal_rx, fatal_seen_tx, Arc::clone(&shutdown_started));
+    tokio::spawn(async move {
+        trigger.await;
+        let _ = stop_tx.send(true);
+    });
+    let grpc = grpc_listener.map(|(listener, _)| {
+        tokio::spawn(serve_grpc(
+            Arc::clone(&state),
+            listener,
+            stopped(stop_rx.clone()),
+        ))
+    });
+    let server = axum::serve(listener, app).with_graceful_shutdown(stopped(stop_rx));
     let grace = config.shutdown_grace();
     let served = tokio::select! {
         result = server => result.map_err(|e| ServerError::Serve { message: e.to_string() }),
@@ -98,6 +113,17 @@ pub async fn serve(config: ServeConfig) -> Result<(), ServerError> {
         }
     };
     served?;
+    if let Some(grpc) = grpc {
+        match tokio::time::timeout(grace, grpc).await {
+            Ok(Ok(result)) => result?,
+            Ok(Err(e)) => {
+                return Err(ServerError::Serve {
+                    message: e.to_string(),
+                })
+            }
+            Err(_) => tracing::warn!("gRPC calls outlived the shutdown grace period"),
+        }
+    }
     match fatal_seen_rx.await {
         Ok(fatal) => Err(fatal),
         Err(_) => {
@@ -106,6 +132,80 @@ pub async fn serve(config: ServeConfig) -> Result<(), ServerError> {
         }
     }
 }
+
+/// A listener on `addr` and the address it got (port 0: a free one).
+async fn bind(addr: SocketAddr) -> Result<(TcpListener, SocketAddr), ServerError> {
+    let error = |e: std::io::Error| ServerError::Bind {
+        addr,
+        message: e.to_string(),
+    };
+    let listener = TcpListener::bind(addr).await.map_err(error)?;
+    let bound = listener.local_addr().map_err(error)?;
+    Ok((listener, bound))
+}
+
+/// Resolves once shutdown has begun.
+async fn stopped(mut stop: watch::Receiver<bool>) {
+    let _ = stop.wait_for(|stopping| *stopping).await;
+}
+
+/// The gRPC service and `grpc.health.v1` on `listener` until `shutdown`.
+async fn serve_grpc(
+    state: Arc<AppState>,
+    listener: TcpListener,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<(), ServerError> {
+    // No Nagle delay: a unary answer is several small writes (headers, message,
+    // trailers), and the client's delayed ACK would hold the later ones ~40 ms.
+    let incoming = tokio_stream::StreamExt::map(
+        tokio_stream::wrappers::TcpListenerStream::new(listener),
+        |accepted| {
+            if let Ok(stream) = &accepted {
+                let _ = stream.set_nodelay(true);
+            }
+            accepted
+        },
+    );
+    let health = grpc::health_service(Arc::clone(&state));
+    let mut builder = tonic::transport::Server::builder();
+    let router = if state.ops_need_key() {
+        builder.add_service(InterceptedService::new(
+            health,
+            grpc::health_auth(Arc::clone(&state)),
+        ))
+    } else {
+        builder.add_service(health)
+    };
+    router
+        .add_service(grpc::service(state))
+        .serve_with_incoming_shutdown(incoming, shutdown)
+        .await
+        .map_err(|e| ServerError::Serve {
+            message: format!("gRPC: {e}"),
+        })
+}
+
+/// Deletes idle sessions every [`SESSION_SWEEP_INTERVAL`] (lookups also
+/// refuse expired ones, so this only returns their memory).
+fn spawn_session_sweeper(state: Arc<AppState>) {
+    tokio::spawn(async move {
+        let mut interval = tokio::time::interval(SESSION_SWEEP_INTERVAL);
+        loop {
+            interval.tick().await;
+            let expired = state.sessions.sweep();
+            if expired > 0 {
+                tracing::info!(
+                    expired,
+                    open = state.sessions.len(),
+                    "idle sessions expired"
+                );
+            }
+        }
+    });
+}
+
+/// How often idle sessions are swept.
+const SESSION_SWEEP_INTERVAL: std::time::Duration = std::time::Duration::from_secs(10);
 
 fn spawn_model_loader(
     state: Arc<AppState>,

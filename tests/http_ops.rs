@@ -150,6 +150,9 @@ async fn openapi_lists_every_route() {
         "/metrics",
         "/v1/stats",
         "/v1/models",
+        "/v1/sessions",
+        "/v1/sessions/{id}",
+        "/v1/sessions/{id}/frames",
     ] {
         assert!(
             doc["paths"].get(path).is_some(),

@@ -9,7 +9,8 @@ use std::path::PathBuf;
 use serde_json::Value;
 use upose3d::api::error::ErrorBody;
 use upose3d::schema::{
-    PersonsResponse, PosesRequest, PosesResponse, TriangulateRequest, TriangulateResponse,
+    PersonsResponse, PosesRequest, PosesResponse, SessionFramesRequest, SessionFramesResponse,
+    SessionInfo, SessionRequest, TriangulateRequest, TriangulateResponse,
 };
 
 fn repo_file(path: &str) -> String {
@@ -41,15 +42,7 @@ fn json_blocks(markdown: &str) -> Vec<String> {
 /// Decodes a document into whichever wire type its top-level keys say it is.
 /// A `/v1/poses` request: its views carry an `image` or name a `part`.
 fn is_poses_request(value: &Value) -> bool {
-    value["frames"].as_array().is_some_and(|frames| {
-        frames.iter().any(|f| {
-            f["views"].as_array().is_some_and(|views| {
-                views
-                    .iter()
-                    .any(|v| v.get("image").is_some() || v.get("part").is_some())
-            })
-        })
-    })
+    upose3d::api::sessions::has_images(value)
 }
 
 fn decode_wire(text: &str, origin: &str) -> Value {
@@ -165,5 +158,31 @@ fn proto_names_every_wire_field() {
     assert!(
         missing.is_empty(),
         "fields on the wire but not in proto/upose3d.proto: {missing:?}"
+    );
+}
+
+/// The session examples (`docs/examples/session-*.json`, written from a real
+/// server) decode into their types, and the proto names every field they use.
+#[test]
+fn session_examples_decode_and_the_proto_names_their_fields() {
+    fn decoded<T: serde::de::DeserializeOwned>(file: &str, used: &mut BTreeSet<String>) {
+        let text = repo_file(&format!("docs/examples/{file}"));
+        let value: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{file}: {e}"));
+        serde_json::from_value::<T>(value.clone()).unwrap_or_else(|e| panic!("{file}: {e}"));
+        keys(&value, used);
+    }
+    let mut used = BTreeSet::new();
+    decoded::<SessionRequest>("session-request.json", &mut used);
+    decoded::<SessionInfo>("session-info.json", &mut used);
+    decoded::<SessionFramesRequest>("session-frames-request.json", &mut used);
+    decoded::<SessionFramesResponse>("session-frames-response.json", &mut used);
+    for free in ["total", "mle", "rig_health"] {
+        used.remove(free);
+    }
+    let fields = proto_fields();
+    let missing: Vec<_> = used.difference(&fields).collect();
+    assert!(
+        missing.is_empty(),
+        "session fields not in proto/upose3d.proto: {missing:?}"
     );
 }

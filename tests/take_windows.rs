@@ -4,8 +4,8 @@
 
 mod common;
 
-use common::{ring_cameras, views_of};
-use serde_json::{json, Value};
+use common::ring_cameras;
+use serde_json::json;
 use upose3d::camera::CameraSpec;
 use upose3d::pipeline::{
     take_windows, validate, Clip, Models, Pipeline, PipelineError, TAKE_WINDOW_FRAMES,
@@ -24,34 +24,9 @@ fn truth(frame: usize) -> [[f64; 3]; 2] {
     ]
 }
 
-/// A deterministic pixel jitter of `amplitude` (px), different per frame, view and joint.
-fn jitter(frame: usize, view: usize, joint: usize, axis: usize, amplitude: f64) -> f64 {
-    let seed = (frame * 31 + view * 7 + joint * 3 + axis) as f64;
-    amplitude * (seed * 12.9898).sin()
-}
-
 fn clip(amplitude: f64) -> (Vec<CameraSpec>, TriangulateRequest) {
     let cameras = ring_cameras(4);
-    let frames: Vec<Value> = (0..FRAMES)
-        .map(|f| {
-            let mut views = views_of(&cameras, &truth(f));
-            for (v, view) in views.iter_mut().enumerate() {
-                for (j, point) in view["keypoints"]
-                    .as_array_mut()
-                    .unwrap()
-                    .iter_mut()
-                    .enumerate()
-                {
-                    let (u, w) = (point[0].as_f64().unwrap(), point[1].as_f64().unwrap());
-                    *point = json!([
-                        u + jitter(f, v, j, 0, amplitude),
-                        w + jitter(f, v, j, 1, amplitude)
-                    ]);
-                }
-            }
-            json!({"views": views})
-        })
-        .collect();
+    let frames = common::jittered_frames(&cameras, FRAMES, amplitude, |f| truth(f).to_vec());
     let request: TriangulateRequest = serde_json::from_value(json!({
         "cameras": cameras, "joints": JOINTS, "frames": frames,
         "options": {"method": "mle", "acceleration_sd": "auto"}

@@ -6,6 +6,7 @@ use axum::body::Body;
 use axum::extract::{FromRequest, Multipart, Request};
 use libfuzzer_sys::fuzz_target;
 use upose3d::api::poses::{gather_images, read_multipart};
+use upose3d::schema::PosesRequest;
 
 const BOUNDARY: &str = "fuzzboundary";
 
@@ -25,7 +26,7 @@ fuzz_target!(|data: &[u8]| {
         let Ok(form) = Multipart::from_request(request, &()).await else {
             return;
         };
-        if let Ok((request, parts)) = read_multipart(form).await {
+        if let Ok((request, parts)) = read_multipart::<PosesRequest>(form).await {
             let cameras = request.cameras.clone().unwrap_or_default();
             let _ = gather_images(request, cameras, parts);
         }

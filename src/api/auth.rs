@@ -114,24 +114,31 @@ fn unauthorized(message: &str) -> Response {
     response
 }
 
+/// Why a request that presents `authorization` (the header's or metadata's
+/// value) is refused, or `None` when it may pass: no keys configured, or
+/// `Bearer <key>` of a known key. Shared by the HTTP middleware and gRPC.
+pub fn bearer_refusal(keys: Option<&ApiKeys>, authorization: Option<&str>) -> Option<&'static str> {
+    let keys = keys?;
+    match authorization.and_then(|v| v.strip_prefix(BEARER)) {
+        None => Some("this server needs `Authorization: Bearer <API key>`"),
+        Some(key) if keys.accepts(key.trim().as_bytes()) => None,
+        Some(_) => Some("unknown API key"),
+    }
+}
+
 /// Lets a request through only with `Authorization: Bearer <key>` of a known key.
 pub async fn require_key(
     State(state): State<Arc<AppState>>,
     request: Request,
     next: Next,
 ) -> Response {
-    let Some(keys) = state.api_keys() else {
-        return next.run(request).await;
-    };
-    let presented = request
+    let authorization = request
         .headers()
         .get(AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix(BEARER));
-    match presented {
-        None => unauthorized("this server needs `Authorization: Bearer <API key>`"),
-        Some(key) if keys.accepts(key.trim().as_bytes()) => next.run(request).await,
-        Some(_) => unauthorized("unknown API key"),
+        .and_then(|v| v.to_str().ok());
+    match bearer_refusal(state.api_keys(), authorization) {
+        None => next.run(request).await,
+        Some(reason) => unauthorized(reason),
     }
 }
 

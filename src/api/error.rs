@@ -14,6 +14,7 @@ use utoipa::ToSchema;
 
 use crate::pipeline::PipelineError;
 use crate::rigs::RigError;
+use crate::session::SessionError;
 
 /// The error code of a response, left in its extensions for the metrics layer.
 #[derive(Debug, Clone, Copy)]
@@ -151,6 +152,39 @@ impl ApiError {
                 error.to_string(),
             ),
             RigError::Io { .. } => ApiError::internal(error.to_string()),
+        }
+    }
+}
+
+/// The status each session failure gets: 404 unknown or expired, 409 for
+/// frames that repeat or skip indices and for a rewritten rig, 429 when the
+/// server holds its most sessions.
+impl From<SessionError> for ApiError {
+    fn from(error: SessionError) -> Self {
+        let message = error.to_string();
+        match error {
+            SessionError::NotFound { .. } => {
+                ApiError::new(StatusCode::NOT_FOUND, "session_not_found", message)
+            }
+            SessionError::Full { .. } => {
+                ApiError::new(StatusCode::TOO_MANY_REQUESTS, "too_many_sessions", message)
+            }
+            SessionError::Repeated { .. } => {
+                ApiError::new(StatusCode::CONFLICT, "frames_repeated", message)
+                    .with_field("first_index")
+            }
+            SessionError::Skipped { .. } => {
+                ApiError::new(StatusCode::CONFLICT, "frames_skipped", message)
+                    .with_field("first_index")
+            }
+            SessionError::RigChanged { .. } | SessionError::RigDeleted { .. } => {
+                ApiError::new(StatusCode::CONFLICT, "rig_changed", message)
+            }
+            SessionError::Invalid { field, message } => ApiError::invalid(field, message),
+            SessionError::TooManyFrames { .. } | SessionError::TooLarge { .. } => {
+                ApiError::payload_too_large(message).with_field("frames")
+            }
+            SessionError::Pipeline(e) => e.into(),
         }
     }
 }

@@ -21,9 +21,9 @@ pub async fn limit_concurrency(
     request: Request,
     next: Next,
 ) -> Response {
-    match Arc::clone(&state.limiter).try_acquire_owned() {
-        Ok(_permit) => next.run(request).await,
-        Err(_) => ApiError::overloaded(state.limits.max_concurrent).into_response(),
+    match state.try_permit() {
+        Some(_permit) => next.run(request).await,
+        None => ApiError::overloaded(state.limits.max_concurrent).into_response(),
     }
 }
 

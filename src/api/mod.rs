@@ -5,12 +5,14 @@
 
 pub mod auth;
 pub mod error;
+pub mod grpc;
 mod middleware;
 pub mod openapi;
 pub mod ops;
 pub mod poses;
 pub mod refine;
 pub mod rigs;
+pub mod sessions;
 pub mod triangulate;
 pub mod viewer;
 
@@ -33,6 +35,7 @@ use tower_http::trace::TraceLayer;
 use crate::models::ModelRegistry;
 use crate::pipeline::{Models, Pipeline};
 use crate::rigs::RigStore;
+use crate::session::{SessionLimits, SessionStore};
 use crate::telemetry::Telemetry;
 use auth::ApiKeys;
 use error::ApiError;
@@ -55,6 +58,8 @@ pub struct AppState {
     pub rigs: Arc<RigStore>,
     /// The pose pipeline every work route calls.
     pub pipeline: Pipeline,
+    /// The open live-capture sessions.
+    pub sessions: SessionStore,
     limiter: Arc<Semaphore>,
     registry: OnceLock<Arc<ModelRegistry>>,
     auth: Option<Auth>,
@@ -82,6 +87,7 @@ impl AppState {
             telemetry: Telemetry::default(),
             rigs: Arc::new(rigs),
             pipeline: Pipeline::loading(),
+            sessions: SessionStore::new(SessionLimits::default()),
             limiter,
             registry: OnceLock::new(),
             auth: None,
@@ -95,6 +101,22 @@ impl AppState {
             protect_ops,
         });
         self
+    }
+
+    /// Caps the sessions at `limits` (replacing the default store; before serving).
+    pub fn with_sessions(mut self, limits: SessionLimits) -> Self {
+        self.sessions = SessionStore::new(limits);
+        self
+    }
+
+    /// A concurrency permit of the work routes (HTTP and gRPC share them), if one is free now.
+    pub fn try_permit(&self) -> Option<tokio::sync::OwnedSemaphorePermit> {
+        Arc::clone(&self.limiter).try_acquire_owned().ok()
+    }
+
+    /// Whether the health, metrics and OpenAPI routes (HTTP and gRPC) need a key too.
+    pub fn ops_need_key(&self) -> bool {
+        self.auth.as_ref().is_some_and(|a| a.protect_ops)
     }
 
     /// The API keys, when authentication is on.
@@ -128,6 +150,12 @@ fn work_routes(state: &Arc<AppState>) -> Router<Arc<AppState>> {
                 .delete(rigs::delete_rig),
         )
         .route("/v1/rigs/{id}/refine", post(refine::refine_rig))
+        .route("/v1/sessions", post(sessions::create_session))
+        .route(
+            "/v1/sessions/{id}",
+            get(sessions::get_session).delete(sessions::delete_session),
+        )
+        .route("/v1/sessions/{id}/frames", post(sessions::append_frames))
         .route(
             "/v1/viewer",
             get(viewer::empty_viewer).post(viewer::posted_viewer),
@@ -161,7 +189,7 @@ fn ops_routes(state: &Arc<AppState>) -> Router<Arc<AppState>> {
         .route("/v2/health/ready", get(ops::v2_ready))
         .route("/metrics", get(ops::metrics))
         .route("/openapi.json", get(openapi::openapi_json));
-    if state.auth.as_ref().is_some_and(|a| a.protect_ops) {
+    if state.ops_need_key() {
         routes.route_layer(axum::middleware::from_fn_with_state(
             Arc::clone(state),
             auth::require_key,

@@ -74,10 +74,25 @@ pub async fn v2_ready(state: State<Arc<AppState>>) -> Result<Json<HealthBody>, A
 #[utoipa::path(get, path = "/metrics", tag = "ops", responses((status = 200, description = "Prometheus text", content_type = "text/plain")))]
 pub async fn metrics(State(state): State<Arc<AppState>>) -> Response {
     let mut text = state.telemetry.metrics.render();
+    text.push_str(&session_gauges(&state.sessions));
     if let Some(registry) = state.registry() {
         text.push_str(&model_usage(registry));
     }
     ([(header::CONTENT_TYPE, PROMETHEUS_CONTENT_TYPE)], text).into_response()
+}
+
+/// The open sessions and their cap.
+fn session_gauges(sessions: &crate::session::SessionStore) -> String {
+    format!(
+        "# HELP upose3d_sessions_open Live-capture sessions open.\n\
+         # TYPE upose3d_sessions_open gauge\n\
+         upose3d_sessions_open {}\n\
+         # HELP upose3d_sessions_max Most sessions the server opens (--max-sessions).\n\
+         # TYPE upose3d_sessions_max gauge\n\
+         upose3d_sessions_max {}\n",
+        sessions.len(),
+        sessions.limits().max_sessions
+    )
 }
 
 /// Per-model counters of the inferences served (the warm-up is not counted).

@@ -13,13 +13,14 @@ use axum::http::header::CONTENT_TYPE;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use base64::Engine;
+use serde::de::DeserializeOwned;
 
 use super::error::{ApiError, ApiJson, ErrorBody};
 use super::triangulate::{record_stages, resolve_cameras};
 use super::AppState;
 use crate::camera::CameraSpec;
 use crate::pipeline::{ImageSource, PosesInput, ViewImageInput, MAX_VIEW_IMAGES};
-use crate::schema::{PosesPersonsResponse, PosesRequest, PosesResponse};
+use crate::schema::{PoseFrameInput, PosesPersonsResponse, PosesRequest, PosesResponse};
 
 /// Multipart part holding the request's JSON.
 pub const METADATA_PART: &str = "metadata";
@@ -40,12 +41,7 @@ pub async fn poses(
     State(state): State<Arc<AppState>>,
     request: Request,
 ) -> Result<Response, ApiError> {
-    let multipart = request
-        .headers()
-        .get(CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.starts_with("multipart/form-data"));
-    let (request, parts) = if multipart {
+    let (request, parts) = if is_multipart(&request) {
         let form = Multipart::from_request(request, &state)
             .await
             .map_err(|e| ApiError::new(e.status(), "malformed_request", e.body_text()))?;
@@ -54,23 +50,52 @@ pub async fn poses(
         let ApiJson(request) = ApiJson::<PosesRequest>::from_request(request, &state).await?;
         (request, None)
     };
-    let cameras = resolve_cameras(&state, request.cameras.as_ref(), request.rig.as_ref())?;
+    Ok(match answer(&state, request, parts).await? {
+        PosesAnswer::Single(response) => Json(response).into_response(),
+        PosesAnswer::Persons(response) => Json(response).into_response(),
+    })
+}
+
+/// What a poses request answers: one person, or every person (`max_persons` > 1).
+#[derive(Debug)]
+pub enum PosesAnswer {
+    Single(PosesResponse),
+    Persons(PosesPersonsResponse),
+}
+
+/// The answer of `/v1/poses` (and of the gRPC `Poses`): `parts` holds the images
+/// the views name with `part` (multipart, gRPC), else they are inline base64.
+pub async fn answer(
+    state: &AppState,
+    request: PosesRequest,
+    parts: Option<HashMap<String, Bytes>>,
+) -> Result<PosesAnswer, ApiError> {
+    let cameras = resolve_cameras(state, request.cameras.as_ref(), request.rig.as_ref())?;
     let persons = request.options.has_persons();
     let input = gather_images(request, cameras, parts)?;
     if persons {
         let (response, stages) = state.pipeline.estimate_poses_persons(input).await?;
-        record_stages(&state, &stages);
-        return Ok(Json(response).into_response());
+        record_stages(state, &stages);
+        return Ok(PosesAnswer::Persons(response));
     }
     let (response, stages) = state.pipeline.estimate_poses(input).await?;
-    record_stages(&state, &stages);
-    Ok(Json(response).into_response())
+    record_stages(state, &stages);
+    Ok(PosesAnswer::Single(response))
+}
+
+/// Whether the request's body is multipart/form-data.
+pub fn is_multipart(request: &Request) -> bool {
+    request
+        .headers()
+        .get(CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("multipart/form-data"))
 }
 
 /// Reads every part of a multipart body: the `metadata` JSON and the image parts by name.
-pub async fn read_multipart(
+pub async fn read_multipart<T: DeserializeOwned>(
     mut form: Multipart,
-) -> Result<(PosesRequest, Option<HashMap<String, Bytes>>), ApiError> {
+) -> Result<(T, Option<HashMap<String, Bytes>>), ApiError> {
     let mut metadata = None;
     let mut parts = HashMap::new();
     while let Some(field) = form
@@ -88,7 +113,7 @@ pub async fn read_multipart(
             .await
             .map_err(|e| ApiError::new(e.status(), "malformed_request", e.body_text()))?;
         if name == METADATA_PART {
-            metadata = Some(serde_json::from_slice::<PosesRequest>(&bytes).map_err(|e| {
+            metadata = Some(serde_json::from_slice::<T>(&bytes).map_err(|e| {
                 ApiError::new(
                     axum::http::StatusCode::UNPROCESSABLE_ENTITY,
                     "invalid_request",
@@ -113,17 +138,30 @@ pub async fn read_multipart(
 pub fn gather_images(
     request: PosesRequest,
     cameras: Vec<CameraSpec>,
-    mut parts: Option<HashMap<String, Bytes>>,
+    parts: Option<HashMap<String, Bytes>>,
 ) -> Result<PosesInput, ApiError> {
-    let views: usize = request.frames.iter().map(|f| f.views.len()).sum();
+    Ok(PosesInput {
+        cameras,
+        joints: request.joints,
+        frames: gather_frames(request.frames, parts)?,
+        options: request.options,
+    })
+}
+
+/// The images of every view of `frames`: inline base64 (JSON) or the named part (multipart).
+pub fn gather_frames(
+    request_frames: Vec<PoseFrameInput>,
+    mut parts: Option<HashMap<String, Bytes>>,
+) -> Result<Vec<Vec<ViewImageInput>>, ApiError> {
+    let views: usize = request_frames.iter().map(|f| f.views.len()).sum();
     if views > MAX_VIEW_IMAGES {
         return Err(ApiError::payload_too_large(format!(
             "{views} view images (frames × views); at most {MAX_VIEW_IMAGES} per request"
         ))
         .with_field("frames"));
     }
-    let mut frames = Vec::with_capacity(request.frames.len());
-    for (f, frame) in request.frames.into_iter().enumerate() {
+    let mut frames = Vec::with_capacity(request_frames.len());
+    for (f, frame) in request_frames.into_iter().enumerate() {
         let mut views = Vec::with_capacity(frame.views.len());
         for (v, view) in frame.views.into_iter().enumerate() {
             let path = format!("frames[{f}].views[{v}]");
@@ -171,12 +209,7 @@ pub fn gather_images(
         }
         frames.push(views);
     }
-    Ok(PosesInput {
-        cameras,
-        joints: request.joints,
-        frames,
-        options: request.options,
-    })
+    Ok(frames)
 }
 
 /// The part a view's image is in when the view does not name one: `"<frame>:<camera>"`.

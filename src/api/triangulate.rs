@@ -1,6 +1,7 @@
 //! `POST /v1/triangulate`: 2D keypoints of calibrated views in, 3D out. Resolves
 //! the request's cameras (inline or a registered rig), hands the request to the
-//! pipeline (`validate` + `solve_clip`) and records the stages it timed.
+//! pipeline (`validate` + `solve_clip`) and records the stages it timed. [`answer`]
+//! is the transport-neutral part, shared with the gRPC `Triangulate`.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -30,16 +31,37 @@ pub async fn triangulate(
     State(state): State<Arc<AppState>>,
     ApiJson(request): ApiJson<TriangulateRequest>,
 ) -> Result<Response, ApiError> {
+    Ok(match answer(&state, request).await? {
+        TriangulateAnswer::Single(response) => Json(response).into_response(),
+        TriangulateAnswer::Persons(response) => Json(response).into_response(),
+    })
+}
+
+/// What a triangulation answers: one person per view, or every person.
+#[derive(Debug)]
+pub enum TriangulateAnswer {
+    Single(TriangulateResponse),
+    Persons(PersonsResponse),
+}
+
+/// The answer of `/v1/triangulate` (and of the gRPC `Triangulate`): resolves the
+/// cameras, validates, solves and records the stages it timed.
+pub async fn answer(
+    state: &AppState,
+    request: TriangulateRequest,
+) -> Result<TriangulateAnswer, ApiError> {
     let started = Instant::now();
-    let specs = resolve_cameras(&state, request.cameras.as_ref(), request.rig.as_ref())?;
+    let specs = resolve_cameras(state, request.cameras.as_ref(), request.rig.as_ref())?;
     if request.has_persons() {
-        return triangulate_persons(&state, specs, &request, started).await;
+        return triangulate_persons(state, specs, &request, started)
+            .await
+            .map(TriangulateAnswer::Persons);
     }
     let method = request.options.method;
     let clip = validate(specs, &request)?;
     let (clip, solved) = state.pipeline.solve_clip(clip, &request.options).await?;
-    record_stages(&state, &solved.stages);
-    Ok(Json(TriangulateResponse {
+    record_stages(state, &solved.stages);
+    Ok(TriangulateAnswer::Single(TriangulateResponse {
         joints: clip.joints,
         units: clip.units,
         method,
@@ -49,8 +71,7 @@ pub async fn triangulate(
         placement_sd: solved.placement_sd,
         warnings: solved.warnings,
         timing_ms: timing_ms(&solved.stages, started),
-    })
-    .into_response())
+    }))
 }
 
 /// The multi-person answer: every person of every frame, with stable ids.
@@ -59,11 +80,11 @@ async fn triangulate_persons(
     specs: Vec<CameraSpec>,
     request: &TriangulateRequest,
     started: Instant,
-) -> Result<Response, ApiError> {
+) -> Result<PersonsResponse, ApiError> {
     let clip = validate_persons(specs, request)?;
     let (clip, solved) = state.pipeline.solve_persons(clip, &request.options).await?;
     record_stages(state, &solved.stages);
-    Ok(Json(PersonsResponse {
+    Ok(PersonsResponse {
         joints: clip.joints,
         units: clip.units,
         method: request.options.method,
@@ -72,11 +93,13 @@ async fn triangulate_persons(
         warnings: solved.warnings,
         timing_ms: timing_ms(&solved.stages, started),
     })
-    .into_response())
 }
 
 /// Milliseconds per stage and in total since `started`.
-fn timing_ms(stages: &StageTimes, started: Instant) -> std::collections::BTreeMap<String, f64> {
+pub(super) fn timing_ms(
+    stages: &StageTimes,
+    started: Instant,
+) -> std::collections::BTreeMap<String, f64> {
     let mut timing_ms = stages.to_ms();
     timing_ms.insert("total".to_string(), started.elapsed().as_secs_f64() * 1e3);
     timing_ms
@@ -95,13 +118,26 @@ pub fn resolve_cameras(
     cameras: Option<&Vec<CameraSpec>>,
     rig: Option<&String>,
 ) -> Result<Vec<CameraSpec>, ApiError> {
+    resolve_rig(state, cameras, rig).map(|(cameras, _)| cameras)
+}
+
+/// [`resolve_cameras`], with the version of the registered rig when the request names one.
+pub fn resolve_rig(
+    state: &AppState,
+    cameras: Option<&Vec<CameraSpec>>,
+    rig: Option<&String>,
+) -> Result<(Vec<CameraSpec>, Option<u64>), ApiError> {
     match (cameras, rig) {
         (Some(_), Some(_)) => Err(ApiError::invalid(
             "rig",
             "give either `cameras` or `rig`, not both",
         )),
-        (Some(cameras), None) => Ok(cameras.clone()),
-        (None, Some(id)) => state.rigs.get(id).map_err(|e| ApiError::from_rig(e, "rig")),
+        (Some(cameras), None) => Ok((cameras.clone(), None)),
+        (None, Some(id)) => state
+            .rigs
+            .get_rig(id)
+            .map(|stored| (stored.cameras, Some(stored.version)))
+            .map_err(|e| ApiError::from_rig(e, "rig")),
         (None, None) => Err(ApiError::invalid(
             "cameras",
             "give `cameras` or the id of a registered `rig`",

@@ -226,17 +226,35 @@ fn intersect_rays(rays: &[(Vector3<f64>, Vector3<f64>)]) -> Option<Vector3<f64>>
     if rays.len() < 2 {
         return None;
     }
-    let mut normal = Matrix3::zeros();
+    // Σ (I − d dᵀ) x = Σ (I − d dᵀ) o, with unit directions d: the symmetric
+    // normal matrix from its six entries, solved by its adjugate.
+    let (mut xx, mut xy, mut xz, mut yy, mut yz, mut zz) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     let mut rhs = Vector3::zeros();
-    for (origin, direction) in rays {
-        let projector = Matrix3::identity() - direction * direction.transpose();
-        normal += projector;
-        rhs += projector * origin;
+    for (origin, d) in rays {
+        xx += 1.0 - d.x * d.x;
+        yy += 1.0 - d.y * d.y;
+        zz += 1.0 - d.z * d.z;
+        xy -= d.x * d.y;
+        xz -= d.x * d.z;
+        yz -= d.y * d.z;
+        rhs += origin - d * d.dot(origin);
     }
-    if normal.determinant().abs() < MIN_RAY_NORMAL_DETERMINANT {
+    let adjugate = Matrix3::new(
+        yy * zz - yz * yz,
+        xz * yz - xy * zz,
+        xy * yz - xz * yy,
+        xz * yz - xy * zz,
+        xx * zz - xz * xz,
+        xy * xz - xx * yz,
+        xy * yz - xz * yy,
+        xy * xz - xx * yz,
+        xx * yy - xy * xy,
+    );
+    let determinant = xx * adjugate.m11 + xy * adjugate.m21 + xz * adjugate.m31;
+    if determinant.abs() < MIN_RAY_NORMAL_DETERMINANT {
         return None;
     }
-    let point = normal.try_inverse()? * rhs;
+    let point = adjugate * rhs / determinant;
     let in_front = rays
         .iter()
         .all(|(origin, direction)| (point - origin).dot(direction) > 0.0);
@@ -269,21 +287,17 @@ impl<'a> Associator<'a> {
             })
             .collect();
         let mut used: Vec<Vec<bool>> = prepared.iter().map(|p| vec![false; p.len()]).collect();
-        let mut seeds = self.seeds(&prepared);
         // Most views a seed can grow to first, then least cost: once a
         // hypothesis with V views is grown, seeds that cannot reach V need not be.
-        let mut bounds: Vec<usize> = seeds
-            .iter()
-            .map(|h| self.view_bound(&prepared, h))
+        let mut bounded: Vec<(usize, Group)> = self
+            .seeds(&prepared)
+            .into_iter()
+            .map(|seed| (self.view_bound(&prepared, &seed), seed))
             .collect();
-        let mut order: Vec<usize> = (0..seeds.len()).collect();
-        order.sort_by(|&a, &b| {
-            bounds[b]
-                .cmp(&bounds[a])
-                .then(seeds[a].cost.total_cmp(&seeds[b].cost))
+        bounded.sort_by(|(bound_a, a), (bound_b, b)| {
+            bound_b.cmp(bound_a).then(a.cost.total_cmp(&b.cost))
         });
-        seeds = order.iter().map(|&i| seeds[i].clone()).collect();
-        bounds = order.iter().map(|&i| bounds[i]).collect();
+        let (bounds, seeds): (Vec<usize>, Vec<Group>) = bounded.into_iter().unzip();
         // Grown lazily: a seed whose two persons are both in a hypothesis already
         // grown this round would grow into it again, so it waits.
         let mut grown: Vec<Option<Group>> = vec![None; seeds.len()];
@@ -502,11 +516,14 @@ impl<'a> Associator<'a> {
                 let Some(expected) = self.expected_centre(view, &centre) else {
                     continue;
                 };
+                let mut projected = None;
                 for (person, candidate) in persons.iter().enumerate() {
                     if used[view][person] || !centroid_near(&expected, candidate) {
                         continue;
                     }
-                    let Some(cost) = self.member_cost(view, candidate, &current.joints) else {
+                    let projected =
+                        projected.get_or_insert_with(|| self.projected(view, &current.joints));
+                    let Some(cost) = self.projected_cost(candidate, projected) else {
                         continue;
                     };
                     if cost <= self.params.max_relative_error
@@ -631,22 +648,54 @@ impl<'a> Associator<'a> {
         person: &Prepared,
         joints: &[Option<Vector3<f64>>],
     ) -> Option<f64> {
+        self.projected_cost(person, &self.projected(view, joints))
+    }
+
+    /// Where 3D joints project in a view: per joint, `None` without a point,
+    /// `Some(None)` behind the camera, else the undistorted pixel. Every
+    /// candidate of a view is measured against one projection.
+    fn projected(
+        &self,
+        view: usize,
+        joints: &[Option<Vector3<f64>>],
+    ) -> Vec<Option<Option<Vector2<f64>>>> {
         let camera = &self.cameras[view];
-        let mut errors: Vec<f64> = Vec::with_capacity(joints.len());
-        for (point, observed) in joints.iter().zip(&person.undistorted) {
-            let (Some(point), Some(observed)) = (point, observed) else {
+        joints
+            .iter()
+            .map(|point| point.as_ref().map(|p| camera.project_undistorted(p).ok()))
+            .collect()
+    }
+
+    /// [`Self::member_cost`] of a person against joints already projected into its view.
+    fn projected_cost(
+        &self,
+        person: &Prepared,
+        projected: &[Option<Option<Vector2<f64>>>],
+    ) -> Option<f64> {
+        // On the stack for skeletons up to STACK_JOINTS joints (every one in use).
+        let mut on_stack = [0.0; STACK_JOINTS];
+        let mut on_heap = Vec::new();
+        let buffer: &mut [f64] = if projected.len() <= STACK_JOINTS {
+            &mut on_stack[..projected.len()]
+        } else {
+            on_heap.resize(projected.len(), 0.0);
+            &mut on_heap
+        };
+        let mut count = 0;
+        for (pixel, observed) in projected.iter().zip(&person.undistorted) {
+            let (Some(pixel), Some(observed)) = (pixel, observed) else {
                 continue;
             };
-            match camera.project_undistorted(point) {
-                Ok(pixel) => errors.push((pixel - observed).norm() / person.size),
-                Err(_) => errors.push(BEHIND_CAMERA_ERROR),
-            }
+            buffer[count] = match pixel {
+                Some(pixel) => (pixel - observed).norm() / person.size,
+                None => BEHIND_CAMERA_ERROR,
+            };
+            count += 1;
         }
-        if errors.len() < self.params.min_common_joints {
+        if count < self.params.min_common_joints {
             return None;
         }
-        let cost = lower_quantile(&mut errors, MEMBER_QUANTILE);
-        let median = lower_quantile(&mut errors, 0.5);
+        let (cost, median) = lower_quantiles(&mut buffer[..count], MEMBER_QUANTILE, 0.5);
         Some(if median > MEDIAN_FACTOR * self.params.max_relative_error {
             median
         } else {
@@ -700,12 +749,30 @@ fn unmatched_persons(
     unmatched
 }
 
-/// The `q` quantile (0…1, nearest rank below) of a non-empty list.
-fn lower_quantile(values: &mut [f64], q: f64) -> f64 {
-    let rank = ((values.len() - 1) as f64 * q).floor() as usize;
-    let (_, value, _) = values.select_nth_unstable_by(rank, f64::total_cmp);
-    *value
+/// The `low` and `high` quantiles (0 ≤ low ≤ high ≤ 1, nearest rank below) of a
+/// non-empty list, which it leaves sorted.
+fn lower_quantiles(values: &mut [f64], low: f64, high: f64) -> (f64, f64) {
+    sort_small(values);
+    let rank = |q: f64| ((values.len() - 1) as f64 * q).floor() as usize;
+    (values[rank(low)], values[rank(high)])
 }
+
+/// Sorts a skeleton's worth of values in place (insertion sort: for a few
+/// dozen values it beats a general sort or two selections).
+fn sort_small(values: &mut [f64]) {
+    for i in 1..values.len() {
+        let value = values[i];
+        let mut j = i;
+        while j > 0 && values[j - 1].total_cmp(&value).is_gt() {
+            values[j] = values[j - 1];
+            j -= 1;
+        }
+        values[j] = value;
+    }
+}
+
+/// Joints whose member errors fit in a stack buffer (more: one allocation).
+const STACK_JOINTS: usize = 64;
 
 #[cfg(test)]
 mod tests {
@@ -890,6 +957,31 @@ mod tests {
         let (view, person, why) = unmatched[1];
         assert_eq!((view, why), (2, Unmatched::NoMatch));
         assert!(person == 0 || person == 3, "one of the two copies is left");
+    }
+
+    #[test]
+    fn lower_quantiles_are_the_nearest_ranks_below_of_the_sorted_values() {
+        let mut random = 0x9e37_79b9_7f4a_7c15_u64;
+        for len in 1..=40 {
+            let values: Vec<f64> = (0..len)
+                .map(|_| {
+                    random ^= random << 13;
+                    random ^= random >> 7;
+                    random ^= random << 17;
+                    (random % 1000) as f64 / 7.0
+                })
+                .collect();
+            let mut sorted = values.clone();
+            sorted.sort_by(f64::total_cmp);
+            let rank = |q: f64| ((len - 1) as f64 * q).floor() as usize;
+            let mut scratch = values.clone();
+            assert_eq!(
+                lower_quantiles(&mut scratch, MEMBER_QUANTILE, 0.5),
+                (sorted[rank(MEMBER_QUANTILE)], sorted[rank(0.5)]),
+                "{values:?}"
+            );
+            assert_eq!(scratch, sorted);
+        }
     }
 
     #[test]

@@ -68,6 +68,7 @@ impl Intrinsics {
     }
 
     /// The pixel of a normalized point: `K · [x, y, 1]`.
+    #[inline]
     pub fn pixel_from_normalized(&self, normalized: &Vector2<f64>) -> Vector2<f64> {
         Vector2::new(
             self.fx * normalized.x + self.skew * normalized.y + self.cx,
@@ -223,6 +224,7 @@ impl Camera {
     }
 
     /// `R · point_in_world + t`.
+    #[inline]
     pub fn point_in_camera(&self, point_in_world: &Vector3<f64>) -> Vector3<f64> {
         self.rotation_camera_from_world * point_in_world + self.translation_camera_from_world
     }
@@ -261,6 +263,7 @@ impl Camera {
     }
 
     /// Undistorted pixel of a world point (`P · [X; 1]` dehomogenized).
+    #[inline]
     pub fn project_undistorted(
         &self,
         point_in_world: &Vector3<f64>,
@@ -326,6 +329,7 @@ impl Camera {
         }
     }
 
+    #[inline]
     fn undistorted_normalized_of(
         &self,
         point_in_world: &Vector3<f64>,

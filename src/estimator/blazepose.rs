@@ -135,6 +135,16 @@ impl Tracker {
         }
     }
 
+    /// A tracker continuing these crops (one per view; `None`: detect afresh).
+    pub fn from_rois(rois: Vec<Option<Roi>>) -> Self {
+        Self { rois }
+    }
+
+    /// The crops the next frame will track from, one per view.
+    pub fn rois(&self) -> &[Option<Roi>] {
+        &self.rois
+    }
+
     /// This frame's crop requests: tracked where the last frame gave a pose.
     pub fn crops(&self) -> Vec<CropRequest> {
         self.rois

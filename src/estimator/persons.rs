@@ -37,6 +37,11 @@ impl PersonsTracker {
         }
     }
 
+    /// A tracker continuing these crops (one list per view).
+    pub fn from_tracked(rois: Vec<Vec<Roi>>) -> Self {
+        Self { rois }
+    }
+
     /// Each view's tracked crops.
     pub fn tracked(&self) -> &[Vec<Roi>] {
         &self.rois

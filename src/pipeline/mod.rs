@@ -16,6 +16,7 @@ mod bones;
 mod clip;
 mod error;
 mod images;
+mod live;
 mod output;
 mod persons;
 mod poses;
@@ -31,14 +32,15 @@ use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
 pub use clip::{
-    missing_view, rig_cameras, rig_units, solver_3d, validate, validate_joints, Clip, MAX_CAMERAS,
-    MAX_FRAMES, MAX_JOINTS, MAX_KEYPOINTS, UNKNOWN_UNITS,
+    missing_view, noise_unstated, rig_cameras, rig_units, solver_3d, validate, validate_joints,
+    Clip, MAX_CAMERAS, MAX_FRAMES, MAX_JOINTS, MAX_KEYPOINTS, UNKNOWN_UNITS,
 };
 pub use error::PipelineError;
 pub use images::{
     decode_rgb, encoded_dimensions, ImageSource, PosesInput, ViewImageInput, MAX_IMAGE_PIXELS,
     MAX_REQUEST_PIXELS, MAX_VIEW_IMAGES, SIZE_TOLERANCE,
 };
+pub use live::{Live2d, Live2dPersons};
 pub use output::null_frames;
 pub use persons::{
     map_persons, validate_persons, PersonsClip, SolvedPersons, MAX_ASSOCIATION_PAIRS,
@@ -46,7 +48,9 @@ pub use persons::{
 };
 pub use poses::DEFAULT_KEYPOINT_SCORE;
 pub use rig::{clip_health, health_warnings, refine_clip, refine_clip_now, MAX_HEALTH_POINTS};
-pub use solve::{solve_without_compiler, Solved, DEFAULT_MAX_SIGMA_3D_MM, MAX_TEMPORAL_FRAMES};
+pub use solve::{
+    solve_without_compiler, RigCheck, Solved, DEFAULT_MAX_SIGMA_3D_MM, MAX_TEMPORAL_FRAMES,
+};
 pub use stage2d::{relabel_mirrored, Stack2d, PERSON_BOX_GROWTH};
 pub use viewer::{result_page, Images};
 pub use windows::{take_windows, TakeWindow, TAKE_WINDOW_FRAMES, TAKE_WINDOW_OVERLAP};

@@ -16,7 +16,7 @@ use super::clip::{
     solver_3d, validate_frame_count, Clip, PersonParts, MAX_KEYPOINTS,
 };
 use super::error::PipelineError;
-use super::solve::mm_per_unit;
+use super::solve::{mm_per_unit, RigCheck};
 use super::{Pipeline, StageTimes};
 use crate::associate::{
     AssociationParams, Associator, Tracker, TrackerParams, Unmatched, DEFAULT_MIN_COMMON_JOINTS,
@@ -56,6 +56,8 @@ pub struct PersonsClip {
     /// A take: each person's temporal solve runs over windows of the take
     /// (`Pipeline::solve_take_clip`) instead of refusing long clips.
     take: bool,
+    /// Whether each person's solve judges the rig.
+    rig_check: RigCheck,
 }
 
 /// The answer of a multi-person request.
@@ -137,7 +139,14 @@ impl PersonsClip {
             mirror: None,
             noise_unstated: false,
             take: false,
+            rig_check: RigCheck::Judge,
         }
+    }
+
+    /// The clip of a caller that judges the rig elsewhere (a session's appends).
+    pub fn without_rig_check(mut self) -> Self {
+        self.rig_check = RigCheck::Skip;
+        self
     }
 
     /// The clip of a recorded take (`upose3d run`): persons tracked longer than
@@ -506,9 +515,11 @@ impl Pipeline {
                 ));
             }
             let (_, solved) = if clip.take {
-                self.solve_take_clip(person_clip, options).await?
+                self.solve_take_clip_checked(person_clip, options, clip.rig_check)
+                    .await?
             } else {
-                self.solve_clip(person_clip, options).await?
+                self.solve_clip_checked(person_clip, options, clip.rig_check)
+                    .await?
             };
             stages.add(&solved.stages);
             for warning in solved.warnings {

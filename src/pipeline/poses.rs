@@ -226,7 +226,7 @@ impl Pipeline {
 }
 
 /// A warning for every frame with fewer than two views that gave a pose.
-fn warn_thin_frames(
+pub(super) fn warn_thin_frames(
     plan: &PosePlan,
     poses: &[Vec<Option<ViewPose>>],
     pose_threshold: f64,

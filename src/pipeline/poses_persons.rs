@@ -22,47 +22,19 @@ impl Pipeline {
         &self,
         input: PosesInput,
     ) -> Result<(PosesPersonsResponse, StageTimes), PipelineError> {
-        if input
-            .frames
-            .iter()
-            .flatten()
-            .any(|view| view.bbox.is_some())
-        {
-            return Err(PipelineError::invalid(
-                "frames[].views[].bbox",
-                "a person box crops one person: with `max_persons` > 1 the detector finds every person",
-            ));
-        }
+        refuse_person_boxes(&input)?;
         let prepared = self.prepare_poses(input)?;
         let PreparedPoses {
             plan, mut warnings, ..
         } = prepared;
-        let Stack2d::BlazePose(blazepose) = &prepared.stack else {
-            return Err(PipelineError::invalid(
-                "options.max_persons",
-                "several people per view need the BlazePose estimator (its detector finds them); the rle estimators crop one given box",
-            ));
-        };
+        let blazepose = persons_blazepose(&prepared.stack)?;
         let mut stages = StageTimes::default();
         let (poses, times) =
             estimate_2d_persons(blazepose, &plan, prepared.max_persons, &mut warnings).await?;
         stages.push("decode", times.decode);
         stages.push("estimator2d", times.estimate);
 
-        let accepted: Vec<Vec<Vec<&PersonPose>>> = poses
-            .iter()
-            .map(|frame| {
-                frame
-                    .iter()
-                    .map(|persons| {
-                        persons
-                            .iter()
-                            .filter(|p| p.pose_score >= prepared.pose_threshold)
-                            .collect()
-                    })
-                    .collect()
-            })
-            .collect();
+        let accepted = accepted_persons(&poses, prepared.pose_threshold);
         let frames = map_persons(&accepted, |p| {
             person_keypoints(&plan, Some(p), prepared.keypoint_threshold)
         });
@@ -100,6 +72,56 @@ impl Pipeline {
             timing_ms,
         };
         Ok((response, stages))
+    }
+}
+
+/// Per frame and view, the people whose pose score reaches `pose_threshold`.
+pub(super) fn accepted_persons(
+    poses: &[Vec<Vec<PersonPose>>],
+    pose_threshold: f64,
+) -> Vec<Vec<Vec<&PersonPose>>> {
+    poses
+        .iter()
+        .map(|frame| {
+            frame
+                .iter()
+                .map(|persons| {
+                    persons
+                        .iter()
+                        .filter(|p| p.pose_score >= pose_threshold)
+                        .collect()
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// A request whose views give a person box (which crops one person) with several people asked for.
+pub(super) fn refuse_person_boxes(input: &PosesInput) -> Result<(), PipelineError> {
+    if input
+        .frames
+        .iter()
+        .flatten()
+        .any(|view| view.bbox.is_some())
+    {
+        return Err(PipelineError::invalid(
+            "frames[].views[].bbox",
+            "a person box crops one person: with `max_persons` > 1 the detector finds every person",
+        ));
+    }
+    Ok(())
+}
+
+/// The BlazePose pair of a several-people request (its detector finds them).
+pub(super) fn persons_blazepose(
+    stack: &Stack2d,
+) -> Result<&crate::estimator::BlazePose, PipelineError> {
+    match stack {
+        Stack2d::BlazePose(blazepose) => Ok(blazepose),
+        _ => Err(PipelineError::invalid(
+            "options.max_persons",
+            "several people per view need the BlazePose estimator (its detector finds them); the rle estimators crop one given box",
+        )),
     }
 }
 

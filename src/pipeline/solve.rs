@@ -127,6 +127,16 @@ fn solver_stage(method: Method) -> &'static str {
     }
 }
 
+/// Whether a solve judges the rig from its clip's keypoints (`Solved::health`
+/// and its warnings).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum RigCheck {
+    #[default]
+    Judge,
+    /// The caller judges the rig elsewhere (a take's windows, a session's appends).
+    Skip,
+}
+
 impl Pipeline {
     /// Runs the requested method over a validated clip, off the async threads.
     /// Gives the clip back with the result.
@@ -134,6 +144,17 @@ impl Pipeline {
         &self,
         clip: Clip,
         options: &TriangulateOptions,
+    ) -> Result<(Clip, Solved), PipelineError> {
+        self.solve_clip_checked(clip, options, RigCheck::Judge)
+            .await
+    }
+
+    /// [`Pipeline::solve_clip`], judging the rig or not.
+    pub async fn solve_clip_checked(
+        &self,
+        clip: Clip,
+        options: &TriangulateOptions,
+        rig_check: RigCheck,
     ) -> Result<(Clip, Solved), PipelineError> {
         let solve = solver_for(options)?;
         let settings = settings_for(options, &clip)?;
@@ -192,7 +213,10 @@ impl Pipeline {
                 out
             });
             let health_started = Instant::now();
-            let health = clip_health(&clip);
+            let health = match rig_check {
+                RigCheck::Judge => clip_health(&clip),
+                RigCheck::Skip => Vec::new(),
+            };
             (
                 clip,
                 refined.map(|(_, r)| r),

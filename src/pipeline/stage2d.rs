@@ -185,9 +185,20 @@ pub async fn estimate_2d(
     plan: &PosePlan,
     warnings: &mut Vec<String>,
 ) -> Result<(Vec<Vec<Option<ViewPose>>>, Stage2dTimes), PipelineError> {
+    let mut tracker = Tracker::new(plan.cameras.len());
+    estimate_2d_tracked(stack, plan, &mut tracker, warnings).await
+}
+
+/// [`estimate_2d`] continuing `tracker` (one crop per plan camera), which is
+/// left at the last frame's crops: how a session carries tracking across requests.
+pub async fn estimate_2d_tracked(
+    stack: &Stack2d,
+    plan: &PosePlan,
+    tracker: &mut Tracker,
+    warnings: &mut Vec<String>,
+) -> Result<(Vec<Vec<Option<ViewPose>>>, Stage2dTimes), PipelineError> {
     let cameras = plan.cameras.len();
     let mut times = Stage2dTimes::default();
-    let mut tracker = Tracker::new(cameras);
     let mirror = MirrorCheck::new(&plan.cameras, stack.joints());
     let mut out = Vec::with_capacity(plan.frames.len());
     for f in 0..plan.frames.len() {
@@ -227,9 +238,21 @@ pub async fn estimate_2d_persons(
     max_persons: usize,
     warnings: &mut Vec<String>,
 ) -> Result<(Vec<Vec<Vec<PersonPose>>>, Stage2dTimes), PipelineError> {
+    let mut tracker = PersonsTracker::new(plan.cameras.len());
+    estimate_2d_persons_tracked(blazepose, plan, max_persons, &mut tracker, warnings).await
+}
+
+/// [`estimate_2d_persons`] continuing `tracker` (its crops per plan camera),
+/// left at the last frame's: a session's people tracked across requests.
+pub async fn estimate_2d_persons_tracked(
+    blazepose: &BlazePose,
+    plan: &PosePlan,
+    max_persons: usize,
+    tracker: &mut PersonsTracker,
+    warnings: &mut Vec<String>,
+) -> Result<(Vec<Vec<Vec<PersonPose>>>, Stage2dTimes), PipelineError> {
     let cameras = plan.cameras.len();
     let mut times = Stage2dTimes::default();
-    let mut tracker = PersonsTracker::new(cameras);
     let mut out = Vec::with_capacity(plan.frames.len());
     for f in 0..plan.frames.len() {
         let (frame, present) = timed_frame(plan, f, warnings, &mut times).await?;

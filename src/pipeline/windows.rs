@@ -6,7 +6,7 @@
 use super::clip::Clip;
 use super::error::PipelineError;
 use super::rig::{clip_health, health_warnings};
-use super::solve::{Solved, MAX_TEMPORAL_FRAMES};
+use super::solve::{RigCheck, Solved, MAX_TEMPORAL_FRAMES};
 use super::{Pipeline, StageTimes};
 use crate::rigfit::CameraHealth;
 use crate::schema::{TemporalPriorOutput, TriangulateOptions};
@@ -82,8 +82,19 @@ impl Pipeline {
         clip: Clip,
         options: &TriangulateOptions,
     ) -> Result<(Clip, Solved), PipelineError> {
+        self.solve_take_clip_checked(clip, options, RigCheck::Judge)
+            .await
+    }
+
+    /// [`Pipeline::solve_take_clip`], judging the rig (once, on the whole clip) or not.
+    pub async fn solve_take_clip_checked(
+        &self,
+        clip: Clip,
+        options: &TriangulateOptions,
+        rig_check: RigCheck,
+    ) -> Result<(Clip, Solved), PipelineError> {
         if !options.asks_trajectories() || clip.frames.len() <= TAKE_WINDOW_FRAMES {
-            return self.solve_clip(clip, options).await;
+            return self.solve_clip_checked(clip, options, rig_check).await;
         }
         let mut parts = Vec::new();
         for window in take_windows(clip.frames.len()) {
@@ -91,10 +102,15 @@ impl Pipeline {
                 frames: clip.frames[window.start..window.end].to_vec(),
                 ..clip.clone()
             };
-            let (_, solved) = self.solve_clip(part, options).await?;
+            let (_, solved) = self
+                .solve_clip_checked(part, options, RigCheck::Skip)
+                .await?;
             parts.push((window, solved));
         }
-        let health = clip_health(&clip);
+        let health = match rig_check {
+            RigCheck::Judge => clip_health(&clip),
+            RigCheck::Skip => Vec::new(),
+        };
         Ok((clip, stitched(parts, health)))
     }
 }

@@ -3,6 +3,8 @@
 
 #![allow(dead_code)]
 
+pub mod grpc;
+
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -15,9 +17,42 @@ use upose3d::camera::{Camera, CameraSpec};
 /// How long a test waits for the server to report its address.
 pub const START_TIMEOUT: Duration = Duration::from_secs(60);
 const LISTEN_MARKER: &str = "listening on http://";
+const GRPC_LISTEN_MARKER: &str = "gRPC listening on grpc://";
+
+/// The address a log line names from byte `start` on (up to the next space).
+fn address_at(line: &str, start: usize) -> String {
+    line[start..]
+        .chars()
+        .take_while(|c| !c.is_whitespace())
+        .collect()
+}
 
 pub fn repo_root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Frame 50 of the four S00 cameras (tests/fixtures/blazepose): camera name and
+/// JPEG bytes.
+pub fn s00_frame_jpegs() -> Vec<(String, Vec<u8>)> {
+    (1..=4)
+        .map(|c| {
+            let path = repo_root().join(format!("tests/fixtures/blazepose/cam0{c}_f050.jpg"));
+            let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            (format!("cam_0{c}"), bytes)
+        })
+        .collect()
+}
+
+/// Images as `/v1/poses` views (base64 in JSON).
+pub fn image_views(images: &[(String, Vec<u8>)]) -> Vec<Value> {
+    use base64::Engine;
+    images
+        .iter()
+        .map(|(camera, bytes)| {
+            json!({"camera": camera,
+                   "image": base64::engine::general_purpose::STANDARD.encode(bytes)})
+        })
+        .collect()
 }
 
 pub fn fixture_models() -> PathBuf {
@@ -27,6 +62,8 @@ pub fn fixture_models() -> PathBuf {
 pub struct Server {
     pub child: Child,
     pub base: String,
+    /// `http://host:port` of the gRPC service (with `--grpc-port`).
+    pub grpc: Option<String>,
     pub data_dir: tempfile::TempDir,
     pub log: mpsc::Receiver<String>,
 }
@@ -110,16 +147,20 @@ impl Server {
         drop(tx);
         let deadline = Instant::now() + START_TIMEOUT;
         let mut seen = Vec::new();
+        let mut grpc = None;
         let base = loop {
             let left = deadline.saturating_duration_since(Instant::now());
             match log.recv_timeout(left) {
                 Ok(line) => {
+                    if let Some(pos) = line.find(GRPC_LISTEN_MARKER) {
+                        grpc = Some(format!(
+                            "http://{}",
+                            address_at(&line, pos + GRPC_LISTEN_MARKER.len())
+                        ));
+                        continue;
+                    }
                     if let Some(pos) = line.find(LISTEN_MARKER) {
-                        let addr: String = line[pos + LISTEN_MARKER.len()..]
-                            .chars()
-                            .take_while(|c| !c.is_whitespace())
-                            .collect();
-                        break format!("http://{addr}");
+                        break format!("http://{}", address_at(&line, pos + LISTEN_MARKER.len()));
                     }
                     seen.push(line);
                 }
@@ -132,6 +173,7 @@ impl Server {
         Self {
             child,
             base,
+            grpc,
             data_dir,
             log,
         }
@@ -291,6 +333,41 @@ pub fn views_of(cameras: &[Value], points: &[[f64; 3]]) -> Vec<Value> {
         .collect()
 }
 
+/// A deterministic pixel jitter of `amplitude` (px), different per frame, view, joint and axis.
+pub fn jitter(frame: usize, view: usize, joint: usize, axis: usize, amplitude: f64) -> f64 {
+    let seed = (frame * 31 + view * 7 + joint * 3 + axis) as f64;
+    amplitude * (seed * 12.9898).sin()
+}
+
+/// `count` frames of `/v1/triangulate` views of the points `truth(frame)`, each
+/// keypoint moved by [`jitter`].
+pub fn jittered_frames(
+    cameras: &[Value],
+    count: usize,
+    amplitude: f64,
+    truth: impl Fn(usize) -> Vec<[f64; 3]>,
+) -> Vec<Value> {
+    (0..count)
+        .map(|f| {
+            let mut views = views_of(cameras, &truth(f));
+            for (v, view) in views.iter_mut().enumerate() {
+                let points = view["keypoints"].as_array_mut().expect("keypoints");
+                for (j, point) in points.iter_mut().enumerate() {
+                    let (u, w) = (
+                        point[0].as_f64().unwrap_or(0.0),
+                        point[1].as_f64().unwrap_or(0.0),
+                    );
+                    *point = json!([
+                        u + jitter(f, v, j, 0, amplitude),
+                        w + jitter(f, v, j, 1, amplitude)
+                    ]);
+                }
+            }
+            json!({"views": views})
+        })
+        .collect()
+}
+
 /// The 17 COCO joints in their canonical names.
 pub const COCO_17: [&str; 17] = [
     "nose",
@@ -360,4 +437,44 @@ pub async fn post_json(server: &Server, path: &str, body: &Value) -> (u16, Value
         .expect("POST");
     let status = response.status().as_u16();
     (status, response.json().await.unwrap_or(Value::Null))
+}
+
+/// The `q` quantile (0..1) of sorted values, linearly interpolated.
+pub fn percentile(sorted: &[f64], q: f64) -> Option<f64> {
+    if sorted.is_empty() {
+        return None;
+    }
+    let position = q * (sorted.len() - 1) as f64;
+    let (lo, hi) = (position.floor() as usize, position.ceil() as usize);
+    Some(sorted[lo] + (sorted[hi] - sorted[lo]) * (position - lo as f64))
+}
+
+/// `VmHWM` / `VmRSS` (the `key` of `/proc/<pid>/status`) of a process, MiB.
+pub fn memory_mib(pid: u32, key: &str) -> Option<f64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with(key))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
+
+/// The server on the shipped models, logging warnings only (the benches' server).
+pub fn shipped_quiet_server() -> Server {
+    shipped_quiet_server_with(&[])
+}
+
+/// [`shipped_quiet_server`] with more `upose3d serve` arguments.
+pub fn shipped_quiet_server_with(args: &[&str]) -> Server {
+    Server::start_with(ServerOptions {
+        args: args.iter().map(|a| a.to_string()).collect(),
+        models: Some(repo_root().join("models")),
+        env: vec![("RUST_LOG".into(), "warn,upose3d::server=info".into())],
+    })
+}
+
+/// The multi-threaded runtime a bench command runs its client in.
+pub fn bench_runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .expect("runtime")
 }

@@ -9,21 +9,32 @@ two participants, bystanders; BSD-3-Clause) through the Rust pipeline.
 3. ``POST /v1/poses`` with ``options.max_persons = 4`` (multipart JPEG frames, in
    requests of each of ``--clips`` frames; ids start afresh in every request, so each
    answer's persons are matched to the run's participants by their 3D position).
+4. One live-capture session (``POST /v1/sessions`` on the rig, the same options as
+   3) fed the take's JPEG frames in appends of each of ``--sessions`` frames, then a
+   ``flush`` append without frames: the session's ids are meant to be stable over
+   the take, so besides "found" each participant's number of distinct session ids
+   (identity switches: ideally 1) and the append latency are reported.
 
 A participant is one of the run's tracks found in at least half of the frames. It
 counts as visible in a frame when its 3D (the run's, the nearest frame it was found
 in where it was not) projects at least half of its joints into two or more images;
 "found" is the share of those frames with a 3D person for it.
 
+Neither 3 nor 4 is synchronized (the frames are sent as they are, like 2's), while the
+participants, their visibility and the 3D centres the answers are matched by come from
+1 (``--sync auto``; the offsets found are in its ``sync``): 2 is the like-for-like
+reference for 3 and 4.
+
 Usage (after ``scripts/run.sh`` has built the release binary once):
-    .venv/bin/python training/scripts/eval_pose2sim_multiperson.py
-writes ``docs/benchmarks/pose2sim_multiperson.json``.
+    .venv/bin/python training/scripts/eval_pose2sim_multiperson.py [--clips ""] [--sessions ""]
+(an empty list skips those passes) writes ``docs/benchmarks/pose2sim_multiperson.json``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import subprocess
 import sys
 import tempfile
@@ -37,7 +48,7 @@ sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
 from upose3d_train import paths  # noqa: E402
-from upose3d_train.serving import Http, start_server  # noqa: E402
+from upose3d_train.serving import start_server  # noqa: E402
 import eval_pose2sim_s00_video as s00v  # noqa: E402
 
 CAMERAS = ["cam01", "cam02", "cam03", "cam04"]
@@ -150,7 +161,7 @@ def poses_pass(http, jpegs, T, clip, joints, nearest, cameras, visible) -> dict:
     frames, timings, warnings = [], [], []
     for first in range(0, T, clip):
         rng = range(first, min(T, first + clip))
-        metadata = {"rig": "demo", "options": {"method": "mle", "max_persons": 4},
+        metadata = {"rig": "demo", "options": POSES_OPTIONS,
                     "frames": [{"views": [{"camera": c} for c in CAMERAS]} for _ in rng]}
         parts = [(f"{i}:{c}", jpegs[v][t].read_bytes()) for i, t in enumerate(rng) for v, c in enumerate(CAMERAS)]
         body, ctype = s00v.multipart(metadata, parts)
@@ -169,6 +180,108 @@ def poses_pass(http, jpegs, T, clip, joints, nearest, cameras, visible) -> dict:
         "mean_timing_ms_per_request": {k: float(np.mean([t[k] for t in timings if k in t])) for k in timings[0]},
         "distinct_warnings": sorted(set(warnings))[:20],
         "participants": participants_report(frames, joints, nearest, cameras, visible),
+    }
+
+
+POSES_OPTIONS = {"method": "mle", "max_persons": 4}
+
+
+def mask_digits(text: str) -> str:
+    return re.sub(r"(?<!\w)\d+(\.\d+)?", "#", text)
+
+
+def session_pass(http, jpegs, T, per_append, joints, nearest, cameras, visible) -> dict:
+    """The take through one session, ``per_append`` frames per append, then a flush."""
+    status, info, _, _ = http.call("POST", "/v1/sessions",
+                                   json.dumps({"rig": "demo", "options": POSES_OPTIONS}).encode())
+    assert status == 201, info
+    sid = info["id"]
+    answered: dict[int, dict] = {}
+    appends, warnings, answer_joints = [], set(), None
+    try:
+        starts = list(range(0, T, per_append)) + [T]  # the last: the flush, no frames
+        for first in starts:
+            flush = first == T
+            rng = range(first, min(T, first + per_append)) if not flush else range(0)
+            doc, ms = s00v.session_append(http, sid, jpegs, CAMERAS, rng, first, flush)
+            answer_joints = doc["joints"] or answer_joints
+            for f in doc["frames"]:
+                assert f["index"] not in answered, f"frame {f['index']} answered twice"
+                answered[f["index"]] = f
+            warnings.update(mask_digits(w) for w in doc.get("warnings", []))
+            appends.append({"first": first, "frames": len(rng), "flush": flush, "client_ms": ms,
+                            "answered": len(doc["frames"]), "pending": doc["pending"],
+                            "timing_ms": doc["timing_ms"]})
+    finally:
+        http.call("DELETE", f"/v1/sessions/{sid}", ctype=None)
+    assert sorted(answered) == list(range(T)), f"answered {len(answered)} of {T} frames"
+    frames = [answered[t] for t in range(T)]
+    joints = joints or answer_joints
+    assert answer_joints == joints, "the session answered other joints than the run"
+    timed = [a for a in appends if not a["flush"]]
+    lat = np.asarray([a["client_ms"] for a in timed])
+    server_keys = sorted({k for a in timed for k in a["timing_ms"]})
+    participants = participants_report(frames, joints, nearest, cameras, visible)
+    # Identities: which session ids were matched (by 3D position) to each participant, frame by frame.
+    ids_of: dict[str, list[int | None]] = {pid: [None] * T for pid in participants}
+    doubles: dict[str, list[int]] = {pid: [] for pid in participants}
+    for t, frame in enumerate(frames):
+        for person in frame["persons"]:
+            key = nearest(t, person)
+            if key is None:
+                continue
+            if ids_of[str(key)][t] is not None:
+                doubles[str(key)].append(t)
+            else:
+                ids_of[str(key)][t] = person["id"]
+    for pid, report in participants.items():
+        seq = ids_of[pid]
+        counts: dict[int, int] = {}
+        for i in seq:
+            if i is not None:
+                counts[i] = counts.get(i, 0) + 1
+        main = max(counts, key=counts.get) if counts else None
+        vis = visible[int(pid)]
+        switches, last = [], None
+        for t, i in enumerate(seq):
+            if i is not None and last is not None and i != last:
+                switches.append({"frame": t, "from": last, "to": i})
+            if i is not None:
+                last = i
+        report.update({
+            "session_ids": len(counts),
+            "frames_per_session_id": {str(k): v for k, v in sorted(counts.items())},
+            "identity_switches": switches,
+            "found_with_main_id_percent": float(100 * sum(1 for t in range(T) if vis[t] and seq[t] == main)
+                                                / max(vis.sum(), 1)),
+            "frames_with_two_persons_matched": doubles[pid],
+            "id_per_frame": seq,
+        })
+    all_ids: dict[int, int] = {}
+    for frame in frames:
+        for person in frame["persons"]:
+            all_ids[person["id"]] = all_ids.get(person["id"], 0) + 1
+    return {
+        "request": f"one session (rig, options {json.dumps(POSES_OPTIONS)}, lag {info['lag']}, history "
+                   f"{info['history']} (at least 4 in a multi-person session)), multipart, {per_append} frame(s) "
+                   "x 4 JPEG views per append, first_index given, then an append of no frames with flush; persons "
+                   "matched to the participants by 3D position (frames as they come: no synchronization)",
+        "info": {k: info[k] for k in ("method", "lag", "history", "max_buffered")},
+        "appends": len(timed),
+        "frames_answered_per_append": [a["answered"] for a in appends],
+        "distinct_session_ids": len(all_ids),
+        "frames_per_session_id": {str(k): v for k, v in sorted(all_ids.items())},
+        "latency": {
+            "append_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+                          "mean": float(lat.mean()), "max": float(lat.max())},
+            "per_frame_ms_mean": float(lat.sum() / T),
+            "flush_ms": appends[-1]["client_ms"],
+            "flush_answered": appends[-1]["answered"],
+            "mean_server_timing_ms": {k: float(np.mean([a["timing_ms"].get(k, 0.0) for a in timed]))
+                                      for k in server_keys},
+        },
+        "distinct_warnings": sorted(warnings)[:20],
+        "participants": participants,
     }
 
 
@@ -196,6 +309,8 @@ def main() -> int:
     ap.add_argument("--binary", type=Path, default=paths.REPO_ROOT / "target" / "release" / "upose3d")
     ap.add_argument("--models", type=Path, default=paths.REPO_ROOT / "models")
     ap.add_argument("--clips", default="25,45", help="frames per /v1/poses request, one pass each (45 frames of 4 views of 1088 x 1920 are under the 400 M pixel limit)")
+    ap.add_argument("--sessions", default="1,25",
+                    help="frames per session append, one session each (then a flush); empty: no session pass")
     ap.add_argument("--out", type=Path, default=paths.REPO_ROOT / "docs" / "benchmarks" / "pose2sim_multiperson.json")
     ap.add_argument("--run-args", default="",
                     help="further `upose3d run` arguments for both takes, e.g. \"--acceleration-sd auto --bone-lengths fit\"")
@@ -211,13 +326,7 @@ def main() -> int:
         T, joints = len(run["frames"]), run["joints"]
         proc, base, _, _ = start_server(args.binary, args.models, tmp / "data", rayon_threads=2)
         try:
-            http = Http(base, timeout=900)
-            for _ in range(600):
-                if http.call("GET", "/health/ready", ctype=None)[0] == 200:
-                    break
-                time.sleep(0.1)
-            status, doc, _, _ = http.call("PUT", "/v1/rigs/demo?format=qualisys", calib.read_bytes(), "text/xml")
-            assert status in (200, 201), doc
+            http = s00v.ready_with_rig(base, calib, "demo", "qualisys", "text/xml", timeout=900)
             status, rig, _, _ = http.call("GET", "/v1/rigs/demo", ctype=None)
             cameras = rig["cameras"]
             # Participants: the synchronized run's long tracks.
@@ -256,6 +365,10 @@ def main() -> int:
             jpegs = [s00v.extract_jpegs(videos / f"{c}.mp4", tmp / "jpeg" / c, None) for c in CAMERAS]
             for clip in [int(c) for c in args.clips.split(",") if c.strip()]:
                 report[f"v1_poses_clip{clip}"] = poses_pass(http, jpegs, T, clip, joints, nearest, cameras, visible)
+            sessions = [int(c) for c in args.sessions.split(",") if c.strip()]
+            if sessions:
+                report["sessions"] = {f"append{n}": session_pass(http, jpegs, T, n, joints, nearest, cameras, visible)
+                                      for n in sessions}
         finally:
             proc.terminate()
             proc.wait(timeout=30)
@@ -268,6 +381,17 @@ def main() -> int:
             print(f"{key:24s} participant {pid}: found {p['found_in_visible']}/{p['visible_frames']} "
                   f"({p['found_percent']:.1f} %), median reprojection {p['median_reprojection_error_px']:.1f} px, "
                   f"worst bone std/mean {worst:.3f}")
+    for name, sess in report.get("sessions", {}).items():
+        lat = sess["latency"]["append_ms"]
+        for pid, p in sess["participants"].items():
+            b = p["bone_length_stability"] or {}
+            worst = max((v["std_over_mean"] for v in b.values() if v["std_over_mean"] is not None), default=None)
+            med = p["median_reprojection_error_px"]
+            print(f"session {name:16s} participant {pid}: found {p['found_in_visible']}/{p['visible_frames']} "
+                  f"({p['found_percent']:.1f} %), session ids {p['session_ids']} {p['frames_per_session_id']}, "
+                  f"median reprojection {med if med is None else round(med, 1)} px, worst bone std/mean "
+                  f"{worst if worst is None else round(worst, 3)}")
+        print(f"session {name:16s} append p50 {lat['p50']:.0f} ms, p99 {lat['p99']:.0f} ms")
     print("offsets:", [(o["camera"], o["offset"], o.get("confidence")) for o in report["upose3d_run_sync_auto"]["sync"]["offsets"]])
     print(f"wrote {args.out}")
     return 0

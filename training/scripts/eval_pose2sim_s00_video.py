@@ -195,6 +195,41 @@ def load_test(http: Http, jpegs: list[list[Path]], requests: int, concurrency: i
     }
 
 
+def session_append(http: Http, sid: str, jpegs: list[list[Path]], cameras: list[str], frames: range,
+                   first: int, flush: bool) -> tuple[dict, float]:
+    """One multipart append of the JPEG frames `frames` (one part per camera and
+    frame) to session `sid`, starting at absolute index `first`: its answer and
+    the client's milliseconds. Asserts a 200 and that no frame is answered twice
+    within the answer."""
+    metadata = {"first_index": first, "frames": [{"views": [{"camera": c} for c in cameras]} for _ in frames],
+                "flush": flush}
+    parts = [(f"{i}:{c}", jpegs[v][t].read_bytes()) for i, t in enumerate(frames) for v, c in enumerate(cameras)]
+    body, ctype = multipart(metadata, parts)
+    status, doc, _, ms = http.call("POST", f"/v1/sessions/{sid}/frames", body, ctype)
+    assert status == 200, doc
+    indices = [f["index"] for f in doc["frames"]]
+    assert len(indices) == len(set(indices)), indices
+    return doc, ms
+
+
+def ready_with_rig(base: str, calib: Path, rig: str, fmt: str, ctype: str, timeout: float = 600) -> Http:
+    """A client of the server at `base` once it is ready (up to a minute), with the
+    calibration file `calib` (format `fmt`, content type `ctype`) registered as `rig`."""
+    http = Http(base, timeout=timeout)
+    for _ in range(600):
+        if http.call("GET", "/health/ready", ctype=None)[0] == 200:
+            break
+        time.sleep(0.1)
+    status, doc, _, _ = http.call("PUT", f"/v1/rigs/{rig}?format={fmt}", calib.read_bytes(), ctype)
+    assert status in (200, 201), doc
+    return http
+
+
+def ready_with_s00_rig(base: str, calib: Path) -> Http:
+    """`ready_with_rig` with the S00 calibration (Pose2Sim TOML) as rig `s00`."""
+    return ready_with_rig(base, calib, "s00", "pose2sim", "application/toml")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=paths.shared_dir() / "data" / "video" / "pose2sim-s00")
@@ -238,13 +273,7 @@ def main() -> int:
         padded = [extract_jpegs(videos / v, tmp / "padded" / v, CALIBRATED_SIZE) for v in VIDEOS]
         proc, base, log, _ = start_server(args.binary, args.models, tmp / "data", rayon_threads=2)
         try:
-            http = Http(base, timeout=600)
-            for _ in range(600):
-                if http.call("GET", "/health/ready", ctype=None)[0] == 200:
-                    break
-                time.sleep(0.1)
-            status, doc, _, _ = http.call("PUT", "/v1/rigs/s00?format=pose2sim", calib.read_bytes(), "application/toml")
-            assert status in (200, 201), doc
+            http = ready_with_s00_rig(base, calib)
             frames, joints, warnings, timings = [], None, [], []
             for first in range(0, T, args.clip):
                 body, ctype = poses_request(jpegs, range(first, min(T, first + args.clip)))
