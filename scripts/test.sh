@@ -5,6 +5,8 @@
 # written on one CPU must hold on another).
 #
 # Env: UPOSE3D_SKIP_OTHER_CPU=1 skips that second pass (a quick local run).
+# PostgreSQL (scripts/setup-postgres.sh) is installed from Debian's package when
+# missing and runs for the length of the tests.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$here"
@@ -12,6 +14,10 @@ cd "$here"
 scripts/setup-ort.sh
 scripts/setup-python.sh
 scripts/setup-chromium.sh
+# A throwaway PostgreSQL for the PostgreSQL rig store's tests (stopped at exit).
+UPOSE3D_TEST_POSTGRES_URL="$(scripts/setup-postgres.sh start | tail -1)"
+export UPOSE3D_TEST_POSTGRES_URL UPOSE3D_REQUIRE_POSTGRES=1
+trap 'scripts/setup-postgres.sh stop' EXIT
 
 echo "== cargo fmt --check"
 cargo fmt --all -- --check

@@ -31,9 +31,15 @@ pub struct ServeConfig {
     /// kept out of the default set); comma-separated or repeated.
     #[arg(long, env = "UPOSE3D_EXTRA_MODELS", value_delimiter = ',')]
     pub extra_models: Vec<PathBuf>,
-    /// Directory where registered rigs are stored.
+    /// Directory where registered rigs are stored (with `--rig-store files`).
     #[arg(long, env = "UPOSE3D_DATA_DIR", default_value = "data")]
     pub data_dir: PathBuf,
+    /// Where the rigs live: `files` (in `--data-dir`, this server's own) or a
+    /// `postgres://user:password@host:port/db` URL, one store for every replica
+    /// (its schema is migrated at start). Prefer the environment variable for a
+    /// URL with a password: it stays out of the process list.
+    #[arg(long, env = "UPOSE3D_RIG_STORE", default_value = crate::rigs::FILE_STORE, hide_env_values = true)]
+    pub rig_store: String,
     /// Path of libonnxruntime.so.1.31.1 (else ORT_DYLIB_PATH, else third_party/onnxruntime).
     #[arg(long, env = "UPOSE3D_ORT_LIB")]
     pub ort_lib: Option<PathBuf>,

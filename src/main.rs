@@ -54,6 +54,33 @@ enum Command {
     /// multi-person `/v1/triangulate` path (association, ids, each person's
     /// solve) against solving each actor alone; a JSON report.
     EvalPersons(EvalPersonsArgs),
+    /// The rig store: copy the rigs of a data folder into PostgreSQL.
+    #[command(subcommand)]
+    Rigs(RigsCommand),
+}
+
+#[derive(Subcommand)]
+enum RigsCommand {
+    /// Copy every rig of a file store (`--data-dir` of a server) into a
+    /// PostgreSQL store, with its version number and kept versions. A rig already
+    /// there with the same cameras is left alone; one with other cameras is
+    /// reported as a conflict (exit 1) unless `--overwrite` writes the file's
+    /// cameras as its next version. The file store is only read.
+    Migrate(MigrateArgs),
+}
+
+#[derive(Args)]
+struct MigrateArgs {
+    /// The data folder (its `rigs/` subfolder is read).
+    #[arg(long)]
+    from: PathBuf,
+    /// The target store, `postgres://user:password@host:port/db` (its schema is
+    /// migrated first).
+    #[arg(long, env = "UPOSE3D_RIG_STORE", hide_env_values = true)]
+    to: String,
+    /// Write a differing rig as the target's next version instead of reporting it.
+    #[arg(long)]
+    overwrite: bool,
 }
 
 #[derive(Args)]
@@ -293,6 +320,54 @@ fn main() -> anyhow::Result<()> {
         Command::Eval(args) => runtime.block_on(eval(args))?,
         Command::RefineRig(args) => runtime.block_on(refine_rig(args))?,
         Command::EvalPersons(args) => runtime.block_on(eval_persons(args))?,
+        Command::Rigs(RigsCommand::Migrate(args)) => runtime.block_on(migrate_rigs(args))?,
+    }
+    Ok(())
+}
+
+/// `upose3d rigs migrate`: one line per rig, then a summary; exit 1 on conflicts.
+async fn migrate_rigs(args: MigrateArgs) -> anyhow::Result<()> {
+    use upose3d::rigs::{migrate_files_to, FileRigStore, MigrationOutcome, RigStore, RigStoreSpec};
+    let from = FileRigStore::open(&args.from)
+        .with_context(|| format!("opening the file store in {}", args.from.display()))?;
+    let spec = RigStoreSpec::parse(&args.to)?;
+    if spec == RigStoreSpec::Files {
+        bail!("--to: give the postgres://… URL of the target store");
+    }
+    let target = RigStore::open(&spec, &args.from).await?;
+    target.check_ready().await?;
+    let report = migrate_files_to(&from, &target, args.overwrite).await?;
+    let mut conflicts = 0;
+    for (id, outcome) in &report {
+        let line = match outcome {
+            MigrationOutcome::Copied { version, kept } => {
+                format!("copied      {id} (version {version}, {kept} kept versions)")
+            }
+            MigrationOutcome::AlreadyThere { version } => {
+                format!("unchanged   {id} (the same cameras, version {version})")
+            }
+            MigrationOutcome::Overwritten { version } => {
+                format!("overwritten {id} (now version {version} there)")
+            }
+            MigrationOutcome::Conflict {
+                from_version,
+                to_version,
+            } => {
+                conflicts += 1;
+                format!("CONFLICT    {id}: file version {from_version} differs from version {to_version} there (left as it is; --overwrite writes it)")
+            }
+        };
+        println!("{line}");
+    }
+    println!(
+        "{} rigs from {} to {}: {} conflicts",
+        report.len(),
+        from.folder().display(),
+        target.describe(),
+        conflicts
+    );
+    if conflicts > 0 {
+        std::process::exit(1);
     }
     Ok(())
 }

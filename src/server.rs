@@ -16,7 +16,7 @@ use crate::api::{self, grpc, AppState, Limits, LoadedModels};
 use crate::config::ServeConfig;
 use crate::models::{ModelError, ModelRegistry, RegistryOptions};
 use crate::pipeline::{Models, StageLoadError};
-use crate::rigs::{RigError, RigStore};
+use crate::rigs::{RigError, RigStore, RigStoreSpec};
 use crate::runtime::{init_ort, locate_ort_library, RuntimeError};
 
 #[derive(Debug, Error)]
@@ -58,7 +58,8 @@ pub async fn serve(config: ServeConfig) -> Result<(), ServerError> {
         max_concurrent: config.max_concurrent,
         request_timeout: config.request_timeout(),
     };
-    let rigs = RigStore::open(&config.data_dir)?;
+    let rigs = RigStore::open(&RigStoreSpec::parse(&config.rig_store)?, &config.data_dir).await?;
+    tracing::info!(store = %rigs.describe(), "rig store open");
     let list: Vec<String> = config.api_keys.iter().map(|k| k.0.clone()).collect();
     let keys = ApiKeys::load(config.api_keys_file.as_deref(), &list)?;
     if !keys.is_empty() {

@@ -168,7 +168,7 @@ async fn kill_9_during_rig_writes_leaves_the_old_or_the_new_rig() {
         println!("round {round}: killed after {written} completed overwrites");
         drop(server);
         let store =
-            upose3d::rigs::RigStore::open(data.path()).expect("the store opens after kill -9");
+            upose3d::rigs::FileRigStore::open(data.path()).expect("the store opens after kill -9");
         let cameras = store.get("studio").expect("the rig is there");
         let t0 = cameras[0].translation[0];
         assert!(

@@ -566,7 +566,7 @@ async fn rigs_are_registered_used_and_survive_a_restart() {
 
     // What a restarted server would load from the same data directory.
     let data_dir = server.data_dir.path().to_path_buf();
-    let store = upose3d::rigs::RigStore::open(&data_dir).unwrap();
+    let store = upose3d::rigs::FileRigStore::open(&data_dir).unwrap();
     assert_eq!(store.get("studio-a").unwrap().len(), 3);
 
     let r = client
@@ -581,7 +581,7 @@ async fn rigs_are_registered_used_and_survive_a_restart() {
         .await
         .unwrap();
     assert_eq!(r.status(), 404);
-    assert!(upose3d::rigs::RigStore::open(&data_dir)
+    assert!(upose3d::rigs::FileRigStore::open(&data_dir)
         .unwrap()
         .get("studio-a")
         .is_err());

@@ -151,7 +151,14 @@ impl ApiError {
                 "rig_store_full",
                 error.to_string(),
             ),
-            RigError::Io { .. } => ApiError::internal(error.to_string()),
+            RigError::Unavailable { .. } => ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "rig_store_unavailable",
+                error.to_string(),
+            ),
+            RigError::Io { .. } | RigError::Store { .. } | RigError::UnknownStore { .. } => {
+                ApiError::internal(error.to_string())
+            }
         }
     }
 }

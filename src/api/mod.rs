@@ -55,7 +55,7 @@ pub struct Limits {
 pub struct AppState {
     pub limits: Limits,
     pub telemetry: Telemetry,
-    pub rigs: Arc<RigStore>,
+    pub rigs: RigStore,
     /// The pose pipeline every work route calls.
     pub pipeline: Pipeline,
     /// The open live-capture sessions.
@@ -85,7 +85,7 @@ impl AppState {
         Self {
             limits,
             telemetry: Telemetry::default(),
-            rigs: Arc::new(rigs),
+            rigs,
             pipeline: Pipeline::loading(),
             sessions: SessionStore::new(SessionLimits::default()),
             limiter,

@@ -42,14 +42,20 @@ pub async fn live() -> Json<HealthBody> {
     })
 }
 
-/// Every model is loaded and answered a warm-up inference.
+/// Every model is loaded and answered a warm-up inference, and the rig store
+/// answers (a PostgreSQL store that is down: 503 with the reason).
 #[utoipa::path(get, path = "/health/ready", tag = "ops", responses(
     (status = 200, body = HealthBody),
-    (status = 503, description = "models still loading", body = ErrorBody)))]
+    (status = 503, description = "models still loading, or the rig store unreachable", body = ErrorBody)))]
 pub async fn ready(State(state): State<Arc<AppState>>) -> Result<Json<HealthBody>, ApiError> {
     let registry = state
         .registry()
         .ok_or_else(|| ApiError::not_ready("models are still loading"))?;
+    state
+        .rigs
+        .check_ready()
+        .await
+        .map_err(|e| ApiError::not_ready(e.to_string()))?;
     Ok(Json(HealthBody {
         status: "ready".to_string(),
         models: Some(registry.len()),
@@ -65,7 +71,7 @@ pub async fn v2_live() -> Json<HealthBody> {
 /// Open Inference Protocol alias of `/health/ready`.
 #[utoipa::path(get, path = "/v2/health/ready", tag = "ops", responses(
     (status = 200, body = HealthBody),
-    (status = 503, description = "models still loading", body = ErrorBody)))]
+    (status = 503, description = "models still loading, or the rig store unreachable", body = ErrorBody)))]
 pub async fn v2_ready(state: State<Arc<AppState>>) -> Result<Json<HealthBody>, ApiError> {
     ready(state).await
 }
@@ -138,6 +144,11 @@ pub async fn models(State(state): State<Arc<AppState>>) -> Result<Json<ModelsBod
     let registry = state
         .registry()
         .ok_or_else(|| ApiError::not_ready("models are still loading"))?;
+    state
+        .rigs
+        .check_ready()
+        .await
+        .map_err(|e| ApiError::not_ready(e.to_string()))?;
     Ok(Json(ModelsBody {
         models: registry.models().cloned().collect(),
     }))

@@ -70,7 +70,7 @@ pub async fn answer(
     request: PosesRequest,
     parts: Option<HashMap<String, Bytes>>,
 ) -> Result<PosesAnswer, ApiError> {
-    let cameras = resolve_cameras(state, request.cameras.as_ref(), request.rig.as_ref())?;
+    let cameras = resolve_cameras(state, request.cameras.as_ref(), request.rig.as_ref()).await?;
     let persons = request.options.has_persons();
     let input = gather_images(request, cameras, parts)?;
     if persons {

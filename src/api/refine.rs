@@ -38,7 +38,7 @@ pub async fn refine_rig(
     Query(query): Query<RefineQuery>,
     ApiJson(request): ApiJson<RefineRequest>,
 ) -> Result<Json<RefineReport>, ApiError> {
-    let rig = state.rigs.get_rig(&id).map_err(|e| match e {
+    let rig = state.rigs.get_rig(&id).await.map_err(|e| match e {
         RigError::NotFound { .. } => ApiError::not_found(e.to_string()),
         other => ApiError::from_rig(other, "id"),
     })?;
@@ -57,11 +57,10 @@ pub async fn refine_rig(
     let refinement = refine_clip(clip, options).await?;
     let mut report = RefineReport::from_refinement(&refinement, &rig.cameras);
     if query.apply && refinement.applied {
-        let store = Arc::clone(&state.rigs);
-        let cameras = report.cameras.clone();
-        let (stored, _) = tokio::task::spawn_blocking(move || store.put_version(&id, cameras))
+        let (stored, _) = state
+            .rigs
+            .put_version(&id, report.cameras.clone())
             .await
-            .map_err(|e| ApiError::internal(e.to_string()))?
             .map_err(|e| ApiError::from_rig(e, "id"))?;
         report.version = Some(stored.version);
     }

@@ -119,10 +119,10 @@ pub async fn put_rig(
         .collect();
     let cameras =
         calib::import(format, &borrowed).map_err(|e| ApiError::invalid("body", e.to_string()))?;
-    let store = Arc::clone(&state.rigs);
-    let (rig, created) = tokio::task::spawn_blocking(move || store.put_version(&id, cameras))
+    let (rig, created) = state
+        .rigs
+        .put_version(&id, cameras)
         .await
-        .map_err(|e| ApiError::internal(e.to_string()))?
         .map_err(|e| ApiError::from_rig(e, "id"))?;
     let status = if created {
         StatusCode::CREATED
@@ -147,8 +147,8 @@ pub async fn get_rig(
     Query(query): Query<VersionQuery>,
 ) -> Result<Json<Rig>, ApiError> {
     let rig = match query.version {
-        None => state.rigs.get_rig(&id),
-        Some(version) => state.rigs.get_version(&id, version),
+        None => state.rigs.get_rig(&id).await,
+        Some(version) => state.rigs.get_version(&id, version).await,
     };
     Ok(Json(rig.map_err(not_found)?))
 }
@@ -160,20 +160,19 @@ pub async fn delete_rig(
     State(state): State<Arc<AppState>>,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    let store = Arc::clone(&state.rigs);
-    tokio::task::spawn_blocking(move || store.delete(&id))
-        .await
-        .map_err(|e| ApiError::internal(e.to_string()))?
-        .map_err(not_found)?;
+    state.rigs.delete(&id).await.map_err(not_found)?;
     Ok(StatusCode::NO_CONTENT)
 }
 
 /// List every rig.
 #[utoipa::path(get, path = "/v1/rigs", tag = "rigs", responses((status = 200, body = RigList)))]
-pub async fn list_rigs(State(state): State<Arc<AppState>>) -> Json<RigList> {
-    Json(RigList {
-        rigs: state.rigs.list(),
-    })
+pub async fn list_rigs(State(state): State<Arc<AppState>>) -> Result<Json<RigList>, ApiError> {
+    let rigs = state
+        .rigs
+        .list()
+        .await
+        .map_err(|e| ApiError::from_rig(e, "id"))?;
+    Ok(Json(RigList { rigs }))
 }
 
 fn not_found(error: crate::rigs::RigError) -> ApiError {

@@ -34,7 +34,7 @@ pub async fn create_session(
     State(state): State<Arc<AppState>>,
     ApiJson(request): ApiJson<SessionRequest>,
 ) -> Result<Response, ApiError> {
-    let info = open(&state, request)?;
+    let info = open(&state, request).await?;
     let location = format!("/v1/sessions/{}", info.id);
     let mut response = (StatusCode::CREATED, Json(info)).into_response();
     if let Ok(location) = HeaderValue::from_str(&location) {
@@ -97,8 +97,9 @@ pub async fn append_frames(
 }
 
 /// Opens a session (the part of `POST /v1/sessions` shared with gRPC).
-pub fn open(state: &AppState, request: SessionRequest) -> Result<SessionInfo, ApiError> {
-    let (cameras, version) = resolve_rig(state, request.cameras.as_ref(), request.rig.as_ref())?;
+pub async fn open(state: &AppState, request: SessionRequest) -> Result<SessionInfo, ApiError> {
+    let (cameras, version) =
+        resolve_rig(state, request.cameras.as_ref(), request.rig.as_ref()).await?;
     let rig = request
         .rig
         .zip(version)
@@ -139,7 +140,7 @@ pub async fn append(
     let started = Instant::now();
     let session = state.sessions.get(id)?;
     let mut session = session.lock().await;
-    check_rig(state, &session)?;
+    check_rig(state, &session).await?;
     let answer = match body {
         AppendBody::Keypoints(request) => {
             let at = AppendAt {
@@ -236,11 +237,11 @@ pub fn typed<T: DeserializeOwned>(value: Value) -> Result<T, ApiError> {
 
 /// A session started on a registered rig stops taking frames once the rig is
 /// rewritten or deleted (its answers would mix two calibrations).
-fn check_rig(state: &AppState, session: &Session) -> Result<(), ApiError> {
+async fn check_rig(state: &AppState, session: &Session) -> Result<(), ApiError> {
     let Some(rig) = session.rig() else {
         return Ok(());
     };
-    match state.rigs.get_rig(&rig.id) {
+    match state.rigs.get_rig(&rig.id).await {
         Ok(current) if current.version == rig.version => Ok(()),
         Ok(current) => Err(SessionError::RigChanged {
             rig: rig.id.clone(),

@@ -51,7 +51,7 @@ pub async fn answer(
     request: TriangulateRequest,
 ) -> Result<TriangulateAnswer, ApiError> {
     let started = Instant::now();
-    let specs = resolve_cameras(state, request.cameras.as_ref(), request.rig.as_ref())?;
+    let specs = resolve_cameras(state, request.cameras.as_ref(), request.rig.as_ref()).await?;
     if request.has_persons() {
         return triangulate_persons(state, specs, &request, started)
             .await
@@ -113,16 +113,18 @@ pub(super) fn record_stages(state: &AppState, stages: &StageTimes) {
 }
 
 /// The cameras of a request: inline, or the registered rig it names.
-pub fn resolve_cameras(
+pub async fn resolve_cameras(
     state: &AppState,
     cameras: Option<&Vec<CameraSpec>>,
     rig: Option<&String>,
 ) -> Result<Vec<CameraSpec>, ApiError> {
-    resolve_rig(state, cameras, rig).map(|(cameras, _)| cameras)
+    resolve_rig(state, cameras, rig)
+        .await
+        .map(|(cameras, _)| cameras)
 }
 
 /// [`resolve_cameras`], with the version of the registered rig when the request names one.
-pub fn resolve_rig(
+pub async fn resolve_rig(
     state: &AppState,
     cameras: Option<&Vec<CameraSpec>>,
     rig: Option<&String>,
@@ -136,6 +138,7 @@ pub fn resolve_rig(
         (None, Some(id)) => state
             .rigs
             .get_rig(id)
+            .await
             .map(|stored| (stored.cameras, Some(stored.version)))
             .map_err(|e| ApiError::from_rig(e, "rig")),
         (None, None) => Err(ApiError::invalid(

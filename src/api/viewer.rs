@@ -39,7 +39,7 @@ pub async fn posted_viewer(
 ) -> Result<Html<String>, ApiError> {
     let cameras = match (&request.cameras, &request.rig) {
         (None, None) => Vec::new(),
-        (cameras, rig) => resolve_cameras(&state, cameras.as_ref(), rig.as_ref())?,
+        (cameras, rig) => resolve_cameras(&state, cameras.as_ref(), rig.as_ref()).await?,
     };
     let page = tokio::task::spawn_blocking(move || {
         let name = request.name.as_deref().unwrap_or("upose3d result");

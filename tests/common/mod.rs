@@ -4,6 +4,7 @@
 #![allow(dead_code)]
 
 pub mod grpc;
+pub mod postgres;
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};

@@ -315,7 +315,9 @@ impl Upose3d for GrpcService {
         let (metadata, _, request) = request.into_parts();
         self.unary("CreateSession", &metadata, async {
             let request = convert::typed(convert::session_request(&request)?)?;
-            sessions::open(&self.state, request).map(convert::session_info)
+            sessions::open(&self.state, request)
+                .await
+                .map(convert::session_info)
         })
         .await
     }
@@ -385,8 +387,9 @@ impl Upose3d for GrpcService {
     }
 }
 
-/// `grpc.health.v1`: `""` and [`SERVICE_NAME`] are NOT_SERVING until every model
-/// is loaded and warmed up (as `/health/ready`), SERVING after; other names NOT_FOUND.
+/// `grpc.health.v1`: `""` and [`SERVICE_NAME`] are SERVING while `/health/ready`
+/// would answer 200 (every model loaded and warmed up, the rig store reachable),
+/// NOT_SERVING otherwise; other names NOT_FOUND.
 pub struct HealthService {
     state: Arc<AppState>,
 }
@@ -397,11 +400,12 @@ pub fn health_service(state: Arc<AppState>) -> HealthServer<HealthService> {
 }
 
 impl HealthService {
-    fn status(&self, service: &str) -> Result<ServingStatus, Status> {
+    async fn status(&self, service: &str) -> Result<ServingStatus, Status> {
         if !(service.is_empty() || service == SERVICE_NAME) {
             return Err(Status::not_found(format!("no service `{service}` here")));
         }
-        Ok(if self.state.registry().is_some() {
+        let ready = self.state.registry().is_some() && self.state.rigs.check_ready().await.is_ok();
+        Ok(if ready {
             ServingStatus::Serving
         } else {
             ServingStatus::NotServing
@@ -421,7 +425,7 @@ impl Health for HealthService {
         &self,
         request: Request<HealthCheckRequest>,
     ) -> Result<Response<HealthCheckResponse>, Status> {
-        let status = self.status(&request.get_ref().service)?;
+        let status = self.status(&request.get_ref().service).await?;
         Ok(Response::new(health_answer(status)))
     }
 
@@ -433,7 +437,7 @@ impl Health for HealthService {
         request: Request<HealthCheckRequest>,
     ) -> Result<Response<Self::WatchStream>, Status> {
         let service = request.into_inner().service;
-        let mut last = self.status(&service)?;
+        let mut last = self.status(&service).await?;
         let (answers, receiver) = mpsc::channel(1);
         let state = Arc::clone(&self.state);
         tokio::spawn(async move {
@@ -443,7 +447,7 @@ impl Health for HealthService {
             }
             loop {
                 tokio::time::sleep(READINESS_POLL).await;
-                let Ok(now) = watched.status(&service) else {
+                let Ok(now) = watched.status(&service).await else {
                     return;
                 };
                 if now != last && answers.send(Ok(health_answer(now))).await.is_err() {

@@ -1,9 +1,8 @@
-//! Registered rigs: named sets of calibrated cameras that requests refer to by id.
-//! They live in memory and in `<data-dir>/rigs/<id>.json`, written atomically
-//! (temporary file, fsync, rename, fsync of the folder), so a crash at any moment
-//! leaves either the old or the new rig, never a broken file. Every write makes a
-//! new version; the versions it replaced are kept in `<id>.versions/<N>.json`
-//! (the last `MAX_KEPT_VERSIONS`).
+//! The file rig store (the default, embedded: nothing to install): rigs in memory
+//! and in `<data-dir>/rigs/<id>.json`, written atomically (temporary file, fsync,
+//! rename, fsync of the folder), so a crash at any moment leaves either the old or
+//! the new rig, never a broken file. Every write makes a new version; the versions
+//! it replaced are kept in `<id>.versions/<N>.json` (the last `MAX_KEPT_VERSIONS`).
 
 use std::collections::BTreeMap;
 use std::fs::{self, File};
@@ -11,70 +10,18 @@ use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::{PoisonError, RwLock};
 
-use serde::{Deserialize, Serialize};
-use thiserror::Error;
-use utoipa::ToSchema;
+use super::{check_cameras, valid_rig_id, Rig, RigError, MAX_KEPT_VERSIONS, MAX_RIGS};
+use crate::camera::CameraSpec;
 
-use crate::camera::{cameras_from_specs, CameraSpec};
-
-/// Longest rig id.
-pub const MAX_RIG_ID_LEN: usize = 64;
-/// Most rigs one server stores.
-pub const MAX_RIGS: usize = 1000;
 const RIGS_FOLDER: &str = "rigs";
 const RIG_EXTENSION: &str = "json";
 const TEMP_SUFFIX: &str = ".tmp";
 const VERSIONS_SUFFIX: &str = ".versions";
-/// Replaced versions kept per rig (older ones are removed).
-pub const MAX_KEPT_VERSIONS: u64 = 100;
 
-#[derive(Debug, Error)]
-pub enum RigError {
-    #[error("invalid rig id `{id}`: use 1 to {MAX_RIG_ID_LEN} letters, digits, '-', '_' or '.', not starting with '.'")]
-    InvalidId { id: String },
-    #[error("no rig `{id}` is registered")]
-    NotFound { id: String },
-    #[error("rig `{id}` has no version {version} (current: {current}; the last {MAX_KEPT_VERSIONS} are kept)")]
-    NoVersion {
-        id: String,
-        version: u64,
-        current: u64,
-    },
-    #[error("{field}: {message}")]
-    InvalidCameras { field: String, message: String },
-    #[error("the server already stores {MAX_RIGS} rigs; delete one first")]
-    Full,
-    #[error("rig storage failed at {path}: {message}")]
-    Io { path: PathBuf, message: String },
-}
-
-/// A stored rig.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
-pub struct Rig {
-    pub id: String,
-    pub cameras: Vec<CameraSpec>,
-    /// 1 for the first write, one more for each write since.
-    #[serde(default = "first_version")]
-    pub version: u64,
-}
-
-fn first_version() -> u64 {
-    1
-}
-
-pub struct RigStore {
+/// Rigs in a data folder, cached in memory (one process owns the folder).
+pub struct FileRigStore {
     folder: PathBuf,
     rigs: RwLock<BTreeMap<String, Rig>>,
-}
-
-/// Whether `id` is a safe rig id (also a safe file name: no separators, no `..`).
-pub fn valid_rig_id(id: &str) -> bool {
-    !id.is_empty()
-        && id.len() <= MAX_RIG_ID_LEN
-        && !id.starts_with('.')
-        && id
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
 }
 
 fn io_error(path: &Path, e: std::io::Error) -> RigError {
@@ -84,23 +31,7 @@ fn io_error(path: &Path, e: std::io::Error) -> RigError {
     }
 }
 
-/// Checks that the cameras form a valid rig (unique names, every field valid).
-pub fn check_cameras(cameras: &[CameraSpec]) -> Result<(), RigError> {
-    if cameras.is_empty() {
-        return Err(RigError::InvalidCameras {
-            field: "cameras".into(),
-            message: "a rig needs at least one camera".into(),
-        });
-    }
-    cameras_from_specs(cameras)
-        .map(drop)
-        .map_err(|e| RigError::InvalidCameras {
-            field: e.field().unwrap_or("cameras").to_string(),
-            message: e.to_string(),
-        })
-}
-
-impl RigStore {
+impl FileRigStore {
     /// Opens (creating if needed) `<data_dir>/rigs` and loads every valid rig in it.
     /// Leftover temporary files of an interrupted write are removed; a file that
     /// does not parse is reported and skipped, never deleted.
@@ -136,6 +67,11 @@ impl RigStore {
         })
     }
 
+    /// The folder the rigs are in.
+    pub fn folder(&self) -> &Path {
+        &self.folder
+    }
+
     fn path_of(&self, id: &str) -> PathBuf {
         self.folder.join(format!("{id}.{RIG_EXTENSION}"))
     }
@@ -165,11 +101,7 @@ impl RigStore {
         if version == current.version {
             return Ok(current);
         }
-        let missing = || RigError::NoVersion {
-            id: id.to_string(),
-            version,
-            current: current.version,
-        };
+        let missing = || current.no_version(version);
         if version == 0 || version > current.version {
             return Err(missing());
         }
@@ -182,6 +114,24 @@ impl RigStore {
             message: e.to_string(),
         })?;
         Ok(rig)
+    }
+
+    /// The replaced versions of a rig kept on disk, oldest first (the current one
+    /// is not among them); a kept file that does not parse is an error.
+    pub fn history(&self, id: &str) -> Result<Vec<Rig>, RigError> {
+        let current = self.get_rig(id)?;
+        let first = current.version.saturating_sub(MAX_KEPT_VERSIONS).max(1);
+        let mut kept = Vec::new();
+        for version in first..current.version {
+            let path = self
+                .versions_of(id)
+                .join(format!("{version}.{RIG_EXTENSION}"));
+            if !path.exists() {
+                continue;
+            }
+            kept.push(self.get_version(id, version)?);
+        }
+        Ok(kept)
     }
 
     pub fn list(&self) -> Vec<Rig> {
@@ -320,7 +270,7 @@ mod tests {
     #[test]
     fn every_write_is_a_version_and_replaced_ones_are_kept_across_a_restart() {
         let dir = tempfile::tempdir().expect("dir");
-        let store = RigStore::open(dir.path()).expect("store");
+        let store = FileRigStore::open(dir.path()).expect("store");
         assert_eq!(
             store
                 .put_version("lab", cameras(1.0))
@@ -337,7 +287,7 @@ mod tests {
                 .version,
             2
         );
-        let store = RigStore::open(dir.path()).expect("reopened");
+        let store = FileRigStore::open(dir.path()).expect("reopened");
         assert_eq!(store.get_rig("lab").expect("current").version, 2);
         assert_eq!(
             store.get_version("lab", 1).expect("v1").cameras[0].translation[0],
