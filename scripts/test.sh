@@ -16,8 +16,14 @@ scripts/setup-python.sh
 scripts/setup-chromium.sh
 # A throwaway PostgreSQL for the PostgreSQL rig store's tests (stopped at exit).
 UPOSE3D_TEST_POSTGRES_URL="$(scripts/setup-postgres.sh start | tail -1)"
-export UPOSE3D_TEST_POSTGRES_URL UPOSE3D_REQUIRE_POSTGRES=1
+export UPOSE3D_TEST_POSTGRES_URL UPOSE3D_REQUIRE_SERVICES=1
 trap 'scripts/setup-postgres.sh stop' EXIT
+# HAProxy, the load balancer of the multi-replica test (tests/replicas_haproxy.rs).
+if ! command -v haproxy >/dev/null && [ ! -x /usr/sbin/haproxy ]; then
+  echo "== installing Debian's haproxy"
+  apt-get update -qq || true
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends haproxy
+fi
 
 echo "== cargo fmt --check"
 cargo fmt --all -- --check

@@ -81,6 +81,12 @@ pub struct ServeConfig {
     /// Seconds a session may stay idle before it is deleted.
     #[arg(long, env = "UPOSE3D_SESSION_IDLE_S", default_value_t = crate::session::DEFAULT_SESSION_IDLE_S)]
     pub session_idle_s: u64,
+    /// This replica's id behind a load balancer (e.g. the pod name): the ids of
+    /// the sessions it creates start with `<id>.`, so the balancer can route a
+    /// session's requests to it, and a request for another replica's session is
+    /// answered 421 naming that replica. Unset: a lone server, plain session ids.
+    #[arg(long, env = "UPOSE3D_REPLICA_ID")]
+    pub replica_id: Option<String>,
     /// Log format.
     #[arg(long, env = "UPOSE3D_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,

@@ -18,6 +18,7 @@ use crate::models::{ModelError, ModelRegistry, RegistryOptions};
 use crate::pipeline::{Models, StageLoadError};
 use crate::rigs::{RigError, RigStore, RigStoreSpec};
 use crate::runtime::{init_ort, locate_ort_library, RuntimeError};
+use crate::session::{valid_replica_id, MAX_REPLICA_ID_LEN};
 
 #[derive(Debug, Error)]
 pub enum ServerError {
@@ -40,6 +41,19 @@ pub enum ServerError {
     Loader { message: String },
     #[error("server error: {message}")]
     Serve { message: String },
+    #[error("--replica-id `{given}`: use 1 to {MAX_REPLICA_ID_LEN} letters, digits or '-', not at either end (a DNS label, as a pod name)")]
+    InvalidReplicaId { given: String },
+}
+
+/// The replica id of `--replica-id`, checked.
+fn replica_id(config: &ServeConfig) -> Result<Option<String>, ServerError> {
+    match config.replica_id.as_deref().map(str::trim) {
+        None | Some("") => Ok(None),
+        Some(id) if valid_replica_id(id) => Ok(Some(id.to_string())),
+        Some(id) => Err(ServerError::InvalidReplicaId {
+            given: id.to_string(),
+        }),
+    }
 }
 
 /// Runs the server until a shutdown signal (Ok) or a fatal start-up error.
@@ -72,7 +86,7 @@ pub async fn serve(config: ServeConfig) -> Result<(), ServerError> {
     let state = Arc::new(
         AppState::new(limits, rigs)
             .with_auth(keys, config.auth_all)
-            .with_sessions(config.session_limits()),
+            .with_sessions(config.session_limits(), replica_id(&config)?),
     );
     spawn_session_sweeper(Arc::clone(&state));
     let grpc_listener = match config.grpc_port {

@@ -163,7 +163,8 @@ impl ApiError {
     }
 }
 
-/// The status each session failure gets: 404 unknown or expired, 409 for
+/// The status each session failure gets: 404 unknown or expired, 421 for a
+/// session another replica owns (the message names it), 409 for
 /// frames that repeat or skip indices and for a rewritten rig, 429 when the
 /// server holds its most sessions.
 impl From<SessionError> for ApiError {
@@ -173,6 +174,11 @@ impl From<SessionError> for ApiError {
             SessionError::NotFound { .. } => {
                 ApiError::new(StatusCode::NOT_FOUND, "session_not_found", message)
             }
+            SessionError::Elsewhere { .. } => ApiError::new(
+                StatusCode::MISDIRECTED_REQUEST,
+                "session_elsewhere",
+                message,
+            ),
             SessionError::Full { .. } => {
                 ApiError::new(StatusCode::TOO_MANY_REQUESTS, "too_many_sessions", message)
             }

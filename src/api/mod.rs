@@ -103,9 +103,10 @@ impl AppState {
         self
     }
 
-    /// Caps the sessions at `limits` (replacing the default store; before serving).
-    pub fn with_sessions(mut self, limits: SessionLimits) -> Self {
-        self.sessions = SessionStore::new(limits);
+    /// Caps the sessions at `limits`, their ids starting with `replica` when
+    /// given (replacing the default store; before serving).
+    pub fn with_sessions(mut self, limits: SessionLimits, replica: Option<String>) -> Self {
+        self.sessions = SessionStore::for_replica(limits, replica);
         self
     }
 

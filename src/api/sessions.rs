@@ -111,7 +111,7 @@ pub async fn open(state: &AppState, request: SessionRequest) -> Result<SessionIn
         options: request.options,
     };
     let window = state.pipeline.compiler().flatten().map(|c| c.window);
-    let session = Session::new(uuid::Uuid::new_v4().simple().to_string(), spec, window)?;
+    let session = Session::new(state.sessions.new_id(), spec, window)?;
     let info = session.info(state.sessions.limits().idle.as_secs_f64());
     state.sessions.insert(session)?;
     Ok(info)

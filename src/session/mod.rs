@@ -11,7 +11,10 @@ mod store;
 
 pub use identities::Identities;
 pub use ring::{solve_span, FrameRing, RingFull, SolveSpan};
-pub use store::{SessionLimits, SessionStore, DEFAULT_MAX_SESSIONS, DEFAULT_SESSION_IDLE_S};
+pub use store::{
+    owner_of, valid_replica_id, SessionLimits, SessionStore, DEFAULT_MAX_SESSIONS,
+    DEFAULT_SESSION_IDLE_S, MAX_REPLICA_ID_LEN,
+};
 
 use crate::camera::{Camera, CameraSpec};
 use crate::density::ResidualModel;
@@ -46,6 +49,14 @@ const BYTES_PER_KEYPOINT: usize =
 pub enum SessionError {
     #[error("no session `{id}` (never created, deleted, or expired after {idle_s} s idle)")]
     NotFound { id: String, idle_s: f64 },
+    /// The session was created by another replica (its id starts with that
+    /// replica's id): its requests go there.
+    #[error("session `{id}` lives on replica `{owner}`, not on this one (`{replica}`): send its requests to `{owner}`")]
+    Elsewhere {
+        id: String,
+        owner: String,
+        replica: String,
+    },
     #[error("the server holds its limit of {max} sessions; delete one or wait for one to expire")]
     Full { max: usize },
     #[error("frames {first}..{end} were already received; the next frame is {expected}")]

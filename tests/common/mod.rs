@@ -430,8 +430,13 @@ pub async fn register_rig_file(server: &Server, id: &str, path: &str, format: &s
 
 /// POSTs a JSON body; the status and the JSON answer (null when it is not JSON).
 pub async fn post_json(server: &Server, path: &str, body: &Value) -> (u16, Value) {
+    post_json_url(&server.url(path), body).await
+}
+
+/// POSTs `body` to `url` (a server's or a balancer's); the status and JSON answer.
+pub async fn post_json_url(url: &str, body: &Value) -> (u16, Value) {
     let response = reqwest::Client::new()
-        .post(server.url(path))
+        .post(url)
         .json(body)
         .send()
         .await

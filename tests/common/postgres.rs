@@ -1,6 +1,6 @@
 //! PostgreSQL for the rig-store tests: a fresh database per test on the server
 //! `scripts/setup-postgres.sh` starts (its URL in `UPOSE3D_TEST_POSTGRES_URL`;
-//! `scripts/test.sh` sets it and `UPOSE3D_REQUIRE_POSTGRES=1`), and a TCP proxy
+//! `scripts/test.sh` sets it and `UPOSE3D_REQUIRE_SERVICES=1`), and a TCP proxy
 //! in front of it that a test can cut and restore: the database "goes down" for
 //! the store exactly as a network or server outage looks to a client.
 
@@ -15,8 +15,8 @@ use tokio::task::JoinHandle;
 pub fn admin_url() -> Option<String> {
     match std::env::var("UPOSE3D_TEST_POSTGRES_URL") {
         Ok(url) if !url.is_empty() => Some(url),
-        _ if std::env::var("UPOSE3D_REQUIRE_POSTGRES").as_deref() == Ok("1") => {
-            panic!("UPOSE3D_REQUIRE_POSTGRES=1 but UPOSE3D_TEST_POSTGRES_URL is unset")
+        _ if services_required() => {
+            panic!("UPOSE3D_REQUIRE_SERVICES=1 but UPOSE3D_TEST_POSTGRES_URL is unset")
         }
         _ => {
             eprintln!(
@@ -25,6 +25,12 @@ pub fn admin_url() -> Option<String> {
             None
         }
     }
+}
+
+/// Whether the run must have the real services (PostgreSQL, HAProxy) rather
+/// than skip the tests that need them (`scripts/test.sh` requires them).
+pub fn services_required() -> bool {
+    std::env::var("UPOSE3D_REQUIRE_SERVICES").as_deref() == Ok("1")
 }
 
 /// A database of its own for one test, dropped with it.
