@@ -6,8 +6,11 @@ projection of canonical 3D joints into every view, and the corruption of those
 projections into what a serving 2D estimator would report: Gaussian noise of varied
 scale, occlusion blobs, left/right limb swaps, truncation at image borders, gross
 outliers and whole bad views, each keypoint with an input sigma (a noisy estimate of
-its true error scale, blind to part of the gross errors). Every keypoint carries a
-bitmask of what was done to it (``Corruption``) for per-corruption evaluation.
+its true error scale, blind to part of the gross errors). Optional (off by default, see
+``CorruptionConfig``): temporally correlated base noise, a shared 3D error per joint
+before the projection, persistent near-miss gross errors spreading across views,
+persistent swap runs and a constant reported sigma. Every keypoint carries a bitmask of
+what was done to it (``Corruption``) for per-corruption evaluation.
 
 The world is the canonical one of ``mocap.py``: metres, +Z up. ``SynthDataset`` draws
 windows from the mocap files of one split (``mocap.split_files``).
@@ -40,6 +43,7 @@ class Corruption(enum.IntFlag):
     BAD_VIEW = 32  # the whole view is wrong (other person, bad calibration, garbage)
     BEHIND_CAMERA = 64  # true position at or behind the camera plane
     SIGMA_BLIND = 128  # a gross error whose reported sigma does not show it
+    NEAR_MISS = 256  # a near-miss gross error: on a neighbouring joint or displaced nearby
 
 
 @dataclass(frozen=True)
@@ -72,6 +76,14 @@ class RigConfig:
     fisheye_k2: float = 0.02
     fisheye_k34: float = 0.005
     max_lens_tries: int = 10
+
+
+#: New-style ``CorruptionConfig`` fields that are probabilities, shares or AR coefficients.
+_UNIT_INTERVAL_FIELDS = (
+    "noise_window_share", "noise_ar_phi", "shared_drift_window_share", "shared_drift_phi",
+    "near_miss_continuation", "near_miss_spread_probability", "near_miss_snap_probability",
+    "swap_frame_rate", "swap_continuation", "constant_sigma_probability",
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -107,6 +119,65 @@ class CorruptionConfig:
     # Per-part multipliers of the outlier rate as (part, factor) pairs; () = 1 everywhere.
     outlier_joint_factor: tuple[tuple[str, float], ...] = ()
 
+    # Every field below is off at its default (no random draws at all, so the samples are
+    # exactly those of before they existed). "Per 0.1 s" persistences and AR coefficients
+    # are converted to the window's frame rate: x_frame = x ** (10 / fps).
+
+    # Temporally correlated base noise (per view, joint and axis): the unit normals become
+    # sqrt(c) * (one draw per window) + sqrt(1 - c) * AR(1), still of unit variance, so the
+    # lag-k correlation is c + (1 - c) * phi_frame ** k. c = ``noise_window_share``.
+    noise_window_share: float = 0.0
+    noise_ar_phi: float = 0.0  # per 0.1 s
+    # A shared 3D error per joint, added before the projection into every view (the target
+    # stays the true 3D joint): zero-mean, per-axis sd in metres in a body frame (lateral =
+    # the horizontal right->left hip direction of the window, horizontal forward, world up;
+    # world axes without both hips). ``shared_offset_sd_m``: one draw per sample and joint,
+    # constant over the window; ``shared_drift_sd_m``: a time-varying part with window
+    # share ``shared_drift_window_share`` and AR coefficient ``shared_drift_phi`` per 0.1 s.
+    shared_offset_sd_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    shared_drift_sd_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    shared_drift_window_share: float = 0.0
+    shared_drift_phi: float = 0.0  # per 0.1 s
+    # Near-miss gross errors (always sigma-blind), as runs of frames per view and joint: a
+    # two-state Markov chain whose stationary rate per keypoint-frame is the part's rate
+    # ((part, rate) pairs; () = off) and whose continuation probability per 0.1 s is
+    # ``near_miss_continuation``. A run either snaps onto the projection of one of the
+    # ``near_miss_snap_candidates`` nearest other joints (not the mirror joint, at least
+    # ``near_miss_snap_min_frac`` of the box away; the keypoint keeps its own noise and
+    # follows that joint) with probability ``near_miss_snap_probability``, or is displaced by
+    # a fixed vector of random direction and log-normal length (median
+    # ``near_miss_median_frac`` of the box, log-sd ``near_miss_log_sd``). Each other view
+    # gets the same run (same frames; the same joint to snap onto, or its own displacement)
+    # with probability ``near_miss_spread_probability``; the per-view rate then grows by
+    # about rate * spread * (views - 1). A near miss landing outside the image is dropped.
+    near_miss_joint_rate: tuple[tuple[str, float], ...] = ()
+    near_miss_continuation: float = 0.0  # per 0.1 s
+    near_miss_spread_probability: float = 0.0
+    near_miss_snap_probability: float = 0.5
+    near_miss_snap_candidates: int = 3
+    near_miss_snap_min_frac: float = 0.08  # of the box
+    near_miss_median_frac: float = 0.185  # of the box
+    near_miss_log_sd: float = 0.4
+    # Persistent left/right swaps, in addition to the ``swap_probability`` ones (on views
+    # without one): Markov runs per view with this stationary rate per view-frame and
+    # continuation ``swap_continuation`` per 0.1 s, each run with its own swap group.
+    swap_frame_rate: float = 0.0
+    swap_continuation: float = 0.0  # per 0.1 s
+    # With this probability per sample every reported sigma is one constant, drawn
+    # uniformly in ``constant_sigma_px`` (a request without scores or sigma; the server
+    # default is 5 px). Gross errors that sigma flagged become SIGMA_BLIND.
+    constant_sigma_probability: float = 0.0
+    constant_sigma_px: tuple[float, float] = (3.0, 10.0)
+
+    def __post_init__(self) -> None:
+        for name in _UNIT_INTERVAL_FIELDS:
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"CorruptionConfig.{name} must be in [0, 1], got {value}")
+        if self.near_miss_snap_candidates < 1:
+            raise ValueError("CorruptionConfig.near_miss_snap_candidates must be at least 1")
+
+
 
 @dataclass(frozen=True)
 class SubjectConfig:
@@ -128,6 +199,11 @@ class SynthConfig:
 
 
 LABEL_DTYPE = np.uint16
+#: Frame rate assumed by ``corrupt`` / ``make_sample`` when the caller gives none (it only
+#: matters for the per-0.1 s persistences, which are off by default).
+DEFAULT_FPS = 30.0
+#: The time unit of the persistence parameters (seconds).
+PERSISTENCE_UNIT_S = 0.1
 #: Lens sanity check: grid points per image axis and allowed round-trip error (px).
 LENS_CHECK_GRID = 9
 LENS_ROUND_TRIP_PX = 1e-6
@@ -199,7 +275,9 @@ def corruption_config(overrides: dict | None = None, joint_noise_factor: dict | 
     bad_parts = sorted(set(parts) - set(JOINT_NOISE_FACTOR))
     if bad_parts:
         raise ValueError(f"unknown joint_noise_factor part(s) {bad_parts}; parts: {sorted(JOINT_NOISE_FACTOR)}")
-    for key, known in (("swap_group_weights", ALL_SWAP_GROUPS), ("outlier_joint_factor", JOINT_NOISE_FACTOR)):
+    pair_fields = (("swap_group_weights", ALL_SWAP_GROUPS), ("outlier_joint_factor", JOINT_NOISE_FACTOR),
+                   ("near_miss_joint_rate", JOINT_NOISE_FACTOR))  # fmt: skip
+    for key, known in pair_fields:
         if key in overrides:
             pairs = dict(overrides[key])
             bad = sorted(set(pairs) - set(known))
@@ -245,6 +323,58 @@ ALL_SWAP_GROUPS = {**SWAP_GROUPS, **EXTRA_SWAP_GROUPS}
 
 def log_uniform(rng: np.random.Generator, low: float, high: float, size=None):
     return np.exp(rng.uniform(np.log(low), np.log(high), size))
+
+
+def per_frame(per_unit: float, fps: float) -> float:
+    """A persistence probability or AR coefficient per ``PERSISTENCE_UNIT_S`` (0.1 s) as
+    the per-frame value at ``fps``: ``per_unit ** (1 / (PERSISTENCE_UNIT_S * fps))``."""
+    if fps <= 0:
+        raise ValueError(f"fps must be positive, got {fps}")
+    return float(per_unit) ** (1.0 / (PERSISTENCE_UNIT_S * fps))
+
+
+def correlated_normal(rng: np.random.Generator, shape, window_share: float = 0.0, phi: float = 0.0) -> np.ndarray:
+    """Unit-variance normals of ``shape`` (time first) with lag-k correlation
+    ``window_share + (1 - window_share) * phi ** k``: sqrt(c) * one draw per window plus
+    sqrt(1 - c) * a stationary AR(1). With both 0 this is exactly ``rng.normal(size=shape)``."""
+    out = rng.normal(size=shape)
+    if phi > 0.0:
+        innovation = np.sqrt(max(1.0 - phi * phi, 0.0))
+        for t in range(1, out.shape[0]):
+            out[t] = phi * out[t - 1] + innovation * out[t]
+    if window_share > 0.0:
+        constant = rng.normal(size=(1,) + tuple(shape[1:]))
+        out = np.sqrt(window_share) * constant + np.sqrt(1.0 - window_share) * out
+    return out
+
+
+def markov_runs(rng: np.random.Generator, n_frames: int, rate, stay: float) -> np.ndarray:
+    """(T, *rate.shape) bool states of independent two-state Markov chains started at their
+    stationary distribution: P(on) = ``rate`` in every frame, P(on at t+1 | on at t) = ``stay``."""
+    rate = np.clip(np.asarray(rate, dtype=float), 0.0, 1.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        onset = np.where(rate < 1.0, rate * (1.0 - stay) / (1.0 - rate), 1.0)
+    onset = np.clip(onset, 0.0, 1.0)
+    draws = rng.random((n_frames,) + rate.shape)
+    on = np.empty(draws.shape, dtype=bool)
+    on[0] = draws[0] < rate
+    for t in range(1, n_frames):
+        on[t] = np.where(on[t - 1], draws[t] < stay, draws[t] < onset)
+    return on
+
+
+def run_spans(on: np.ndarray) -> list[tuple[tuple[int, ...], slice]]:
+    """The runs of a (T, ...) bool array: (index of the chain, frame slice), in index order."""
+    starts = on.copy()
+    starts[1:] &= ~on[:-1]
+    runs = []
+    for idx in zip(*np.nonzero(starts)):
+        t0, rest = int(idx[0]), tuple(int(i) for i in idx[1:])
+        t1 = t0 + 1
+        while t1 < on.shape[0] and on[(t1,) + rest]:
+            t1 += 1
+        runs.append((rest, slice(t0, t1)))
+    return runs
 
 
 def rotation_about_z(angle_rad: float) -> np.ndarray:
@@ -418,7 +548,9 @@ class _Observed:
         return np.take_along_axis(truth, self.source_joint[..., None].astype(np.int64), axis=2)
 
 
-def _base_noise(rng, truth, front, box, names, cfg: CorruptionConfig) -> _Observed:
+def _base_noise(rng, truth, front, box, names, cfg: CorruptionConfig, fps: float = DEFAULT_FPS, detected=None) -> _Observed:
+    """Gaussian noise around ``detected`` (the projection of the shared-3D-error joints;
+    default ``truth``), its reported sigma, and the initial labels."""
     n_frames, n_views, n_joints, _ = truth.shape
     level = log_uniform(rng, *cfg.noise_frac)
     view_gain = np.exp(rng.normal(0.0, cfg.view_noise_log_sd, n_views))
@@ -426,7 +558,9 @@ def _base_noise(rng, truth, front, box, names, cfg: CorruptionConfig) -> _Observ
     true_sigma = level * box[None, :, None, None] * view_gain[None, :, None, None] * joint_gain[None, None, :, None]
     true_sigma = true_sigma * np.exp(rng.normal(0.0, cfg.anisotropy_log_sd, (1, n_views, n_joints, 2)))
     true_sigma = np.broadcast_to(true_sigma, truth.shape)
-    keypoints = truth + rng.normal(size=truth.shape) * true_sigma
+    phi = per_frame(cfg.noise_ar_phi, fps) if cfg.noise_ar_phi > 0.0 else 0.0
+    normals = correlated_normal(rng, truth.shape, cfg.noise_window_share, phi)
+    keypoints = (truth if detected is None else detected) + normals * true_sigma
     estimate = np.exp(rng.normal(0.0, cfg.sigma_estimate_log_sd, truth.shape[:-1] + (1,)))
     bias = np.exp(rng.normal(0.0, cfg.view_sigma_bias_log_sd, (1, n_views, 1, 1)))
     sigma = np.maximum(true_sigma * estimate * bias, cfg.min_sigma_px)
@@ -477,24 +611,37 @@ def swap_permutation(names, group: str) -> np.ndarray:
     return perm
 
 
-def _swaps(rng, obs: _Observed, names, cfg: CorruptionConfig) -> None:
-    n_frames, n_views = obs.present.shape[:2]
+def _swap_group(rng, cfg: CorruptionConfig) -> str:
+    if cfg.swap_group_weights:
+        options, weights = zip(*cfg.swap_group_weights)
+        weights = np.asarray(weights, dtype=float)
+        return options[int(rng.choice(len(options), p=weights / weights.sum()))]
     groups = list(SWAP_GROUPS)
+    return groups[int(rng.integers(len(groups)))]
+
+
+def _apply_swap(obs: _Observed, names, group: str, span: slice, v: int) -> None:
+    perm = swap_permutation(names, group)
+    changed = perm != np.arange(len(names))
+    for arr in (obs.keypoints, obs.sigma, obs.present, obs.labels, obs.source_joint):
+        arr[span, v] = arr[span, v][:, perm]
+    obs.labels[span, v, changed] |= _bits(Corruption.SWAPPED | Corruption.SIGMA_BLIND)
+
+
+def _swaps(rng, obs: _Observed, names, cfg: CorruptionConfig, fps: float = DEFAULT_FPS) -> None:
+    n_frames, n_views = obs.present.shape[:2]
+    swapped = np.zeros(n_views, dtype=bool)
     for v in range(n_views):
         if rng.random() >= cfg.swap_probability:
             continue
-        if cfg.swap_group_weights:
-            options, weights = zip(*cfg.swap_group_weights)
-            weights = np.asarray(weights, dtype=float)
-            group = options[int(rng.choice(len(options), p=weights / weights.sum()))]
-        else:
-            group = groups[int(rng.integers(len(groups)))]
-        perm = swap_permutation(names, group)
-        changed = perm != np.arange(len(names))
-        span = _random_span(rng, n_frames)
-        for arr in (obs.keypoints, obs.sigma, obs.present, obs.labels, obs.source_joint):
-            arr[span, v] = arr[span, v][:, perm]
-        obs.labels[span, v, changed] |= _bits(Corruption.SWAPPED | Corruption.SIGMA_BLIND)
+        group = _swap_group(rng, cfg)
+        _apply_swap(obs, names, group, _random_span(rng, n_frames), v)
+        swapped[v] = True
+    if cfg.swap_frame_rate <= 0.0:
+        return
+    on = markov_runs(rng, n_frames, np.where(swapped, 0.0, cfg.swap_frame_rate), per_frame(cfg.swap_continuation, fps))
+    for (v,), span in run_spans(on):
+        _apply_swap(obs, names, _swap_group(rng, cfg), span, v)
 
 
 def _outliers(rng, obs: _Observed, truth, box, cameras, cfg: CorruptionConfig, names=()) -> None:
@@ -547,6 +694,111 @@ def _bad_view(rng, obs: _Observed, joints3d, cameras, cfg: CorruptionConfig) -> 
     obs.present[:, v] = front & cam_mod.inside_image(cam, obs.keypoints[:, v])
     obs.labels[:, v] |= _bits(Corruption.BAD_VIEW | Corruption.SIGMA_BLIND)
     return v
+
+
+def _snap_target(rng, content, v: int, k: int, t: int, box, mirror, cfg: CorruptionConfig) -> int | None:
+    """A joint near slot k in view v at frame t for a near miss to snap onto (None if none)."""
+    d = np.linalg.norm(content[t, v] - content[t, v, k], axis=-1)
+    d[[k, mirror[k]]] = np.nan
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(d) & (d >= cfg.near_miss_snap_min_frac * box[v])
+    if not ok.any():
+        return None
+    candidates = np.flatnonzero(ok)[np.argsort(d[ok], kind="stable")][: cfg.near_miss_snap_candidates]
+    return int(candidates[int(rng.integers(len(candidates)))])
+
+
+def _near_misses(rng, obs: _Observed, content, box, cameras, cfg: CorruptionConfig, names, fps: float, skip_view=None) -> None:
+    """Near-miss gross errors (``CorruptionConfig.near_miss_*``): runs per view and joint,
+    spread to other views, sigma unchanged."""
+    if not cfg.near_miss_joint_rate:
+        return
+    n_frames, n_views, n_joints = obs.present.shape
+    rates = dict(cfg.near_miss_joint_rate)
+    rate = np.array([rates.get(joint_part(n), 0.0) for n in names], dtype=float)
+    if not rate.any():
+        return
+    rate = np.broadcast_to(rate, (n_views, n_joints)).copy()
+    if skip_view is not None:
+        rate[skip_view] = 0.0
+    on = markov_runs(rng, n_frames, rate, per_frame(cfg.near_miss_continuation, fps))
+    mirror = skeleton.mirror_permutation(names)
+    labels = _bits(Corruption.NEAR_MISS | Corruption.SIGMA_BLIND)
+
+    def displacement(v: int) -> np.ndarray:
+        length = box[v] * cfg.near_miss_median_frac * np.exp(rng.normal(0.0, cfg.near_miss_log_sd))
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        return length * np.array([np.cos(angle), np.sin(angle)])
+
+    def apply(v: int, k: int, span: slice, shift: np.ndarray) -> None:
+        use = obs.present[span, v, k] & ((obs.labels[span, v, k] & _bits(Corruption.NEAR_MISS)) == 0)
+        use &= np.all(np.isfinite(shift), axis=-1)
+        if not use.any():
+            return
+        frames = np.arange(span.start, span.stop)[use]
+        obs.keypoints[frames, v, k] += shift[use]
+        obs.labels[frames, v, k] |= labels
+        inside = cam_mod.inside_image(cameras[v], obs.keypoints[frames, v, k])
+        obs.present[frames, v, k] &= inside
+
+    for (v, k), span in run_spans(on):
+        length = span.stop - span.start
+        target = _snap_target(rng, content, v, k, span.start, box, mirror, cfg) if rng.random() < cfg.near_miss_snap_probability else None
+        if target is not None:
+            apply(v, k, span, content[span, v, target] - content[span, v, k])
+        else:
+            apply(v, k, span, np.broadcast_to(displacement(v), (length, 2)))
+        if cfg.near_miss_spread_probability <= 0.0:
+            continue
+        for v2 in range(n_views):
+            if v2 == v or v2 == skip_view or rng.random() >= cfg.near_miss_spread_probability:
+                continue
+            if target is not None:
+                apply(v2, k, span, content[span, v2, target] - content[span, v2, k])
+            else:
+                apply(v2, k, span, np.broadcast_to(displacement(v2), (length, 2)))
+
+
+def body_axes(joints3d: np.ndarray, names) -> np.ndarray:
+    """(3, 3) rows = unit axes in world of a window's body frame: lateral (horizontal, right
+    -> left hip, averaged over the window), horizontal forward-or-back, world up. World
+    axes when the hips are missing or coincide."""
+    names = list(names)
+    up = np.asarray(mocap.CANONICAL_UP, dtype=float)
+    if "left_hip" in names and "right_hip" in names:
+        lateral = np.nanmean(joints3d[:, names.index("left_hip")] - joints3d[:, names.index("right_hip")], axis=0)
+        lateral = lateral - (lateral @ up) * up
+        norm = np.linalg.norm(lateral)
+        if np.isfinite(norm) and norm > 1e-6:
+            lateral = lateral / norm
+            return np.stack([lateral, np.cross(up, lateral), up])
+    return np.eye(3)
+
+
+def _shared_errors(rng, joints3d: np.ndarray, names, cfg: CorruptionConfig, fps: float) -> np.ndarray | None:
+    """``joints3d`` plus the shared 3D error per joint (``CorruptionConfig.shared_*``), or None when off."""
+    offset_sd = np.asarray(cfg.shared_offset_sd_m, dtype=float)
+    drift_sd = np.asarray(cfg.shared_drift_sd_m, dtype=float)
+    if not offset_sd.any() and not drift_sd.any():
+        return None
+    n_frames, n_joints, _ = joints3d.shape
+    delta = np.zeros((n_frames, n_joints, 3))
+    if offset_sd.any():
+        delta += rng.normal(size=(1, n_joints, 3)) * offset_sd
+    if drift_sd.any():
+        phi = per_frame(cfg.shared_drift_phi, fps) if cfg.shared_drift_phi > 0.0 else 0.0
+        delta += correlated_normal(rng, (n_frames, n_joints, 3), cfg.shared_drift_window_share, phi) * drift_sd
+    return joints3d + delta @ body_axes(joints3d, names)
+
+
+def _constant_sigma(rng, obs: _Observed, cfg: CorruptionConfig) -> bool:
+    """With ``constant_sigma_probability``: every sigma one constant; whether it happened."""
+    if cfg.constant_sigma_probability <= 0.0 or rng.random() >= cfg.constant_sigma_probability:
+        return False
+    obs.sigma[...] = rng.uniform(*cfg.constant_sigma_px)
+    flagged = (obs.labels & _bits(Corruption.OUTLIER | Corruption.OCCLUDED_GUESSED)) != 0
+    obs.labels[flagged] |= _bits(Corruption.SIGMA_BLIND)
+    return True
 
 
 def _truncation_shift(rng, cam: Camera, uv: np.ndarray, ok: np.ndarray, cfg: CorruptionConfig) -> Camera:
@@ -613,21 +865,29 @@ class SynthSample:
 
 
 def corrupt(
-    rng: np.random.Generator, cameras: list[Camera], joints3d: np.ndarray, names, cfg: CorruptionConfig
+    rng: np.random.Generator, cameras: list[Camera], joints3d: np.ndarray, names, cfg: CorruptionConfig, fps: float | None = None
 ) -> tuple[list[Camera], np.ndarray, _Observed, int | None]:
-    """Shift for truncation, project, add noise, swap labels, drop what left the image,
-    then occlusion, outliers and a bad view.
+    """Shift for truncation, project (the truth, and the joints with their shared 3D
+    error), add noise, swap labels, drop what left the image, then occlusion, outliers, a
+    bad view, near misses and a constant sigma. ``fps`` (default ``DEFAULT_FPS``) is the
+    window's frame rate, for the per-0.1 s persistences.
 
     Labels describe what a slot holds: after a swap, slot k holds the observation of
     its mirror joint (``source_joint``), and TRUNCATED means that observation's true
     position is outside the image.
     """
+    fps = DEFAULT_FPS if fps is None else float(fps)
     cameras = _apply_truncation(rng, cameras, joints3d, cfg)
     truth, front = project_views(cameras, joints3d)
     inside = np.stack([cam_mod.inside_image(c, truth[:, v]) for v, c in enumerate(cameras)], axis=1)
     box = view_box_size(truth, front & inside)
-    obs = _base_noise(rng, truth, front, box, names, cfg)
-    _swaps(rng, obs, names, cfg)
+    shifted = _shared_errors(rng, joints3d, names, cfg, fps)
+    detected = None
+    if shifted is not None:
+        detected, detected_front = project_views(cameras, shifted)
+        detected = np.where((detected_front & np.all(np.isfinite(detected), axis=-1))[..., None], detected, truth)
+    obs = _base_noise(rng, truth, front, box, names, cfg, fps, detected)
+    _swaps(rng, obs, names, cfg, fps)
     content = obs.content_truth(truth)
     outside = np.stack([~cam_mod.inside_image(c, content[:, v]) for v, c in enumerate(cameras)], axis=1)
     obs.labels[obs.present & outside] |= _bits(Corruption.TRUNCATED)
@@ -635,19 +895,22 @@ def corrupt(
     _occlusions(rng, obs, content, box, cfg)
     _outliers(rng, obs, content, box, cameras, cfg, names)
     bad = _bad_view(rng, obs, joints3d, cameras, cfg)
+    _near_misses(rng, obs, content, box, cameras, cfg, names, fps, skip_view=bad)
+    _constant_sigma(rng, obs, cfg)
     return cameras, truth, obs, bad
 
 
 def make_sample(
-    rng: np.random.Generator, joints3d: np.ndarray, cfg: SynthConfig, n_views: int | None = None, names=None
+    rng: np.random.Generator, joints3d: np.ndarray, cfg: SynthConfig, n_views: int | None = None, names=None, fps: float | None = None
 ) -> SynthSample:
-    """A sample from a window of canonical joints (T, J, 3) in metres, +Z up."""
+    """A sample from a window of canonical joints (T, J, 3) in metres, +Z up, at ``fps``
+    frames per second (default ``DEFAULT_FPS``)."""
     names = tuple(cfg.joints if names is None else names)
     if n_views is None:
         n_views = int(rng.integers(cfg.rig.min_views, cfg.rig.max_views + 1))
     subject, aug = augment_subject(rng, joints3d, names, cfg.subject)
     cameras = random_rig(rng, subject, n_views, cfg.rig)
-    cameras, truth, obs, bad = corrupt(rng, cameras, subject, names, cfg.corruption)
+    cameras, truth, obs, bad = corrupt(rng, cameras, subject, names, cfg.corruption, fps)
     keypoints = np.where(obs.present[..., None], obs.keypoints, np.nan)
     sigma = np.where(obs.present[..., None], obs.sigma, np.nan)
     return SynthSample(cameras, names, subject, truth, keypoints, sigma, obs.labels, obs.source_joint, bad, aug)
@@ -699,5 +962,5 @@ def sample_from_clip(rng: np.random.Generator, clip: mocap.MocapClip, cfg: Synth
     frames = slice(start, start + (cfg.window - 1) * stride + 1, stride)
     offsets = skeleton.sample_marker_offsets(rng)
     joints3d = clip.canonical(frames, offsets, cfg.joints)
-    sample = make_sample(rng, joints3d, cfg, n_views)
+    sample = make_sample(rng, joints3d, cfg, n_views, fps=clip.fps / stride)
     return dataclasses.replace(sample, source=clip.source.name, file=clip.path.name, start_frame=start, stride=stride)

@@ -91,8 +91,14 @@ class DataConfig:
     # E.g. ``configs/corruption-h36m-sh.json`` (fitted to Human3.6M detections).
     corruption: dict = field(default_factory=dict)
     joint_noise_factor: dict = field(default_factory=dict)
+    # Frame rates the windows are resampled to (``synth.SynthConfig.target_fps``, one drawn
+    # per sample); empty = the synth default.
+    target_fps: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "target_fps", tuple(float(f) for f in self.target_fps))
+        if any(f <= 0 for f in self.target_fps):
+            raise ValueError(f"data.target_fps must be positive, got {list(self.target_fps)}")
         self.corruption_config()  # unknown keys fail at load time, not in a data worker
 
     def corruption_config(self) -> synth.CorruptionConfig:
@@ -248,7 +254,8 @@ def collate(windows: list[Window]) -> dict[str, torch.Tensor]:
 
 
 def synth_config(cfg: TrainConfig) -> synth.SynthConfig:
-    return synth.SynthConfig(window=cfg.model.window, joints=cfg.model.joint_names, corruption=cfg.data.corruption_config())
+    fps = {"target_fps": cfg.data.target_fps} if cfg.data.target_fps else {}
+    return synth.SynthConfig(window=cfg.model.window, joints=cfg.model.joint_names, corruption=cfg.data.corruption_config(), **fps)
 
 
 class BatchStream(torch.utils.data.IterableDataset):
