@@ -13,7 +13,7 @@ RUN PYTHON=python3 scripts/setup-ort.sh \
 
 FROM debian:bookworm-slim AS runtime
 RUN apt-get update \
- && apt-get install -y --no-install-recommends ca-certificates curl \
+ && apt-get install -y --no-install-recommends ca-certificates curl ffmpeg \
  && rm -rf /var/lib/apt/lists/* \
  && useradd --system --uid 10001 --home /var/lib/upose3d --create-home upose3d
 COPY --from=builder /src/target/release/upose3d /usr/local/bin/upose3d

@@ -31,8 +31,8 @@ echo "== cargo test (library, HTTP and golden-vector tests)"
 cargo test --all-targets --locked --no-fail-fast
 echo "== cargo check of the fuzz targets (they build against the library's API)"
 cargo check --manifest-path fuzz/Cargo.toml --bins --locked
-echo "== pytest (model toolkit)"
-.venv/bin/python -m pytest -q training/tests
+echo "== pytest (model toolkit; the Helm chart, linted, rendered and validated offline)"
+.venv/bin/python -m pytest -q training/tests deploy/tests
 
 if [[ "${UPOSE3D_SKIP_OTHER_CPU:-0}" != 1 ]]; then
   scripts/test-other-cpu.sh

@@ -1,8 +1,9 @@
 //! Two `upose3d serve` replicas on one PostgreSQL rig store (`--rig-store
 //! postgres://…`): a rig written through one is read through the other, and a
-//! replica whose database goes away answers 503 on readiness and on rig calls
-//! (never a 500, never a crash), keeps serving requests that carry their
-//! cameras, and recovers when the database is back.
+//! replica whose database goes away (the network to it cut, or the PostgreSQL
+//! server stopped) answers 503 on readiness and on rig calls (never a 500, never
+//! a crash), keeps serving requests that carry their cameras, and recovers when
+//! the database is back.
 
 mod common;
 
@@ -47,6 +48,18 @@ async fn wait_for(server: &Server, path: &str, status: u16, text: &str, within: 
     }
 }
 
+/// Waits until readiness answers 503 for the rig store; its body.
+async fn store_down(server: &Server) -> Value {
+    wait_for(
+        server,
+        "/health/ready",
+        503,
+        "rig store",
+        Duration::from_secs(15),
+    )
+    .await
+}
+
 #[tokio::test]
 async fn replicas_share_rigs_and_one_whose_database_is_gone_answers_503_then_recovers() {
     let Some(admin) = admin_url() else { return };
@@ -73,14 +86,7 @@ async fn replicas_share_rigs_and_one_whose_database_is_gone_answers_503_then_rec
     );
 
     proxy.cut();
-    let body = wait_for(
-        &b,
-        "/health/ready",
-        503,
-        "rig store",
-        Duration::from_secs(15),
-    )
-    .await;
+    let body = store_down(&b).await;
     assert!(!body.to_string().contains("password"), "{body}");
     let (status, body) = b.get_json("/v1/rigs/stage-1").await;
     assert_eq!(status, 503, "{body}");
@@ -124,14 +130,7 @@ async fn a_replica_whose_database_is_unreachable_at_start_serves_unready_and_say
     let server = replica("postgres://upose3d:hunter2@127.0.0.1:1/rigs");
     let (status, body) = server.get_json("/health/live").await;
     assert_eq!(status, 200, "{body}");
-    let body = wait_for(
-        &server,
-        "/health/ready",
-        503,
-        "rig store",
-        Duration::from_secs(15),
-    )
-    .await;
+    let body = store_down(&server).await;
     let text = body.to_string();
     assert!(
         text.contains("rig store") && text.contains("127.0.0.1:1"),
@@ -142,4 +141,80 @@ async fn a_replica_whose_database_is_unreachable_at_start_serves_unready_and_say
     assert_eq!(status, 503, "{body}");
     let log = server.drain_log().join("\n");
     assert!(!log.contains("hunter2"), "no password in the log:\n{log}");
+}
+
+/// A PostgreSQL server of this test's own (`scripts/setup-postgres.sh` with its
+/// own folder and port), so the test can stop and start it.
+struct OwnPostgres {
+    dir: tempfile::TempDir,
+    port: u16,
+}
+
+impl OwnPostgres {
+    fn script(&self, action: &str) -> String {
+        let output =
+            std::process::Command::new(common::repo_root().join("scripts/setup-postgres.sh"))
+                .arg(action)
+                .env("UPOSE3D_PG_DIR", self.dir.path())
+                .env("UPOSE3D_PG_PORT", self.port.to_string())
+                .output()
+                .expect("run scripts/setup-postgres.sh");
+        assert!(
+            output.status.success(),
+            "setup-postgres.sh {action}: {}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        String::from_utf8_lossy(&output.stdout).trim().to_string()
+    }
+}
+
+impl Drop for OwnPostgres {
+    fn drop(&mut self) {
+        self.script("stop");
+    }
+}
+
+#[tokio::test]
+async fn postgres_stopped_mid_run_makes_503s_and_the_server_recovers_when_it_is_back() {
+    let Some(_) = admin_url() else { return };
+    let dir = tempfile::Builder::new()
+        .prefix("upose3d-pg-stop-")
+        .tempdir_in("/tmp")
+        .expect("dir");
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("port")
+        .port();
+    let postgres = OwnPostgres { dir, port };
+    let url = postgres.script("start");
+    let server = replica(&url);
+    server.wait_ready().await;
+    let cameras = ring_cameras(3);
+    assert_eq!(put_rig(&server, "stage", &cameras).await.0, 201);
+
+    postgres.script("stop");
+    store_down(&server).await;
+    let (status, body) = put_rig(&server, "stage", &cameras[..2]).await;
+    assert_eq!(status, 503, "{body}");
+    assert_eq!(body["error"]["code"], "rig_store_unavailable", "{body}");
+    assert_eq!(server.get_json("/v1/rigs/stage").await.0, 503);
+    assert_eq!(server.get_json("/health/live").await.0, 200, "no crash");
+
+    postgres.script("start");
+    wait_for(
+        &server,
+        "/health/ready",
+        200,
+        "ready",
+        Duration::from_secs(30),
+    )
+    .await;
+    let (status, rig) = server.get_json("/v1/rigs/stage").await;
+    assert_eq!((status, rig["version"].as_u64()), (200, Some(1)), "{rig}");
+    assert_eq!(
+        rig["cameras"].as_array().map(Vec::len),
+        Some(3),
+        "the refused write wrote nothing"
+    );
+    assert_eq!(put_rig(&server, "stage", &cameras[..2]).await.0, 200);
 }
