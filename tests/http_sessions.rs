@@ -462,3 +462,52 @@ async fn a_multi_person_session_keeps_each_persons_id_across_appends() {
 fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
     (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt()
 }
+
+/// `kill -9` loses the sessions (they live in memory, as the README and
+/// ARCHITECTURE say) and only them: the restarted server answers their ids 404,
+/// keeps the rigs, and a new session on the same rig answers the same frames.
+#[tokio::test]
+async fn kill_9_loses_the_sessions_in_memory_and_nothing_else() {
+    let data = tempfile::tempdir().expect("data dir");
+    let data_dir = data.path().to_string_lossy().into_owned();
+    let start = || Server::start_with(ServerOptions::default().arg("--data-dir", &data_dir));
+    let mut server = start();
+    server.wait_ready().await;
+    let response = reqwest::Client::new()
+        .put(server.url("/v1/rigs/ring"))
+        .json(&json!({"cameras": ring_cameras(3)}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 201);
+    let body = json!({"rig": "ring", "joints": COCO_17, "options": {"method": "mle", "lag": 0}});
+    let frames = keypoint_frames(3);
+    let id = create(&server, &body).await;
+    let (status, before) = append(&server, &id, &json!({"frames": &frames[..2]})).await;
+    assert_eq!(status, 200, "{before}");
+
+    server.signal("KILL");
+    server.wait_exit(std::time::Duration::from_secs(10));
+    drop(server);
+    let server = start();
+    server.wait_ready().await;
+    assert_error(
+        append(
+            &server,
+            &id,
+            &json!({"first_index": 2, "frames": &frames[2..]}),
+        )
+        .await,
+        404,
+        "session_not_found",
+    );
+    let (status, rig) = server.get_json("/v1/rigs/ring").await;
+    assert_eq!((status, rig["version"].as_u64()), (200, Some(1)), "{rig}");
+    let again = create(&server, &body).await;
+    let (status, after) = append(&server, &again, &json!({"frames": &frames[..2]})).await;
+    assert_eq!(status, 200, "{after}");
+    assert_eq!(
+        after["frames"], before["frames"],
+        "the same frames, the same answers"
+    );
+}
