@@ -316,9 +316,30 @@ async fn sessions_are_capped_expire_when_idle_and_end_when_their_rig_changes() {
         let cameras = ring_cameras(4);
         vec![json!({"views": views_of(&cameras, &coco_pose(0))})]
     };
-    let (status, out) = append(&server, &third, &json!({"frames": frames})).await;
+    let (status, out) = append(&server, &third, &json!({"frames": frames.clone()})).await;
     assert_eq!(status, 200, "{out}");
     assert_eq!(out["frames"][0]["index"], 0);
+
+    // Deleting the rig ends them too, with the reason.
+    let response = reqwest::Client::new()
+        .delete(server.url("/v1/rigs/ring"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 204);
+    let (status, out) = append(&server, &third, &json!({"frames": frames})).await;
+    assert_eq!(
+        (status, out["error"]["code"].as_str()),
+        (409, Some("rig_changed")),
+        "{out}"
+    );
+    assert!(
+        out["error"]["message"]
+            .as_str()
+            .unwrap_or("")
+            .contains("deleted"),
+        "{out}"
+    );
 }
 
 #[tokio::test]
