@@ -29,6 +29,8 @@ echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== cargo test (library, HTTP and golden-vector tests)"
 cargo test --all-targets --locked --no-fail-fast
+echo "== the multi-replica figures (tests/replicas_haproxy.rs again, its printout shown)"
+cargo test --locked --test replicas_haproxy -- --nocapture 2>&1 | grep -E "^(kills:|throughput )|test result"
 echo "== cargo check of the fuzz targets (they build against the library's API)"
 cargo check --manifest-path fuzz/Cargo.toml --bins --locked
 echo "== pytest (model toolkit; the Helm chart, linted, rendered and validated offline)"
