@@ -181,11 +181,10 @@ async fn postgres_stopped_mid_run_makes_503s_and_the_server_recovers_when_it_is_
         .prefix("upose3d-pg-stop-")
         .tempdir_in("/tmp")
         .expect("dir");
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("port")
-        .port();
-    let postgres = OwnPostgres { dir, port };
+    let postgres = OwnPostgres {
+        dir,
+        port: common::free_port(),
+    };
     let url = postgres.script("start");
     let server = replica(&url);
     server.wait_ready().await;

@@ -18,7 +18,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use common::postgres::{admin_url, services_required, TestDatabase};
-use common::{percentile, ring_cameras, views_of, Server, ServerOptions};
+use common::{free_port, percentile, ring_cameras, views_of, Server, ServerOptions};
 use serde_json::{json, Value};
 use upose3d::rigs::MAX_KEPT_VERSIONS;
 
@@ -56,13 +56,6 @@ fn haproxy() -> Option<PathBuf> {
         eprintln!("skipped: no haproxy (run scripts/test.sh, or apt-get install haproxy)");
     }
     found
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("a free port")
-        .port()
 }
 
 /// One replica: its id, fixed port (so the balancer finds it after a restart)

@@ -10,7 +10,7 @@ use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::{PoisonError, RwLock};
 
-use super::{check_cameras, valid_rig_id, Rig, RigError, MAX_KEPT_VERSIONS, MAX_RIGS};
+use super::{check_cameras, checked_id, valid_rig_id, Rig, RigError, MAX_KEPT_VERSIONS, MAX_RIGS};
 use crate::camera::CameraSpec;
 
 const RIGS_FOLDER: &str = "rigs";
@@ -86,9 +86,7 @@ impl FileRigStore {
 
     /// The current version of a rig.
     pub fn get_rig(&self, id: &str) -> Result<Rig, RigError> {
-        if !valid_rig_id(id) {
-            return Err(RigError::InvalidId { id: id.to_string() });
-        }
+        checked_id(id)?;
         let rigs = self.rigs.read().unwrap_or_else(PoisonError::into_inner);
         rigs.get(id)
             .cloned()
@@ -143,21 +141,10 @@ impl FileRigStore {
             .collect()
     }
 
-    /// Stores the rig (replacing one of the same id); true when it is new.
-    pub fn put(&self, id: &str, cameras: Vec<CameraSpec>) -> Result<bool, RigError> {
-        if !valid_rig_id(id) {
-            return Err(RigError::InvalidId { id: id.to_string() });
-        }
-        check_cameras(&cameras)?;
-        Ok(self.put_version(id, cameras)?.1)
-    }
-
     /// Stores the rig as its next version, keeping the replaced one; the stored rig
     /// and whether it is new.
     pub fn put_version(&self, id: &str, cameras: Vec<CameraSpec>) -> Result<(Rig, bool), RigError> {
-        if !valid_rig_id(id) {
-            return Err(RigError::InvalidId { id: id.to_string() });
-        }
+        checked_id(id)?;
         check_cameras(&cameras)?;
         let mut rigs = self.rigs.write().unwrap_or_else(PoisonError::into_inner);
         let previous = rigs.get(id).cloned();
@@ -196,9 +183,7 @@ impl FileRigStore {
     }
 
     pub fn delete(&self, id: &str) -> Result<(), RigError> {
-        if !valid_rig_id(id) {
-            return Err(RigError::InvalidId { id: id.to_string() });
-        }
+        checked_id(id)?;
         let mut rigs = self.rigs.write().unwrap_or_else(PoisonError::into_inner);
         if !rigs.contains_key(id) {
             return Err(RigError::NotFound { id: id.to_string() });
