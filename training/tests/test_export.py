@@ -46,6 +46,27 @@ def test_graph_contract(exported):
     assert outputs == {"mu": ["B", t, j, 2], "sigma": ["B", t, j, 2]}
 
 
+def test_every_linear_layer_exports_as_one_gemm(exported):
+    model, out = exported
+    proto = onnx.load(str(out / f"{NAME}.onnx"))
+    ops = [node.op_type for node in proto.graph.node]
+    linears = [m for m in model.modules() if isinstance(m, torch.nn.Linear)]
+    flow_linears = [m for m in model.flow.modules() if isinstance(m, torch.nn.Linear)]
+    assert all(isinstance(m, C.FlatLinear) for m in linears if not any(m is f for f in flow_linears))
+    assert ops.count("Gemm") == len(linears) - len(flow_linears)  # the flow is not in the graph
+
+
+def test_flat_linear_is_nn_linear_on_any_leading_shape():
+    torch.manual_seed(0)
+    flat = C.FlatLinear(6, 5)
+    plain = torch.nn.Linear(6, 5)
+    plain.load_state_dict(flat.state_dict())
+    for shape in [(6,), (4, 6), (2, 3, 6), (2, 3, 4, 6)]:
+        x = torch.randn(*shape)
+        torch.testing.assert_close(flat(x), plain(x), rtol=1e-6, atol=1e-6)
+        assert flat(x).shape == (*shape[:-1], 5)
+
+
 def test_metadata(exported):
     _, out = exported
     meta = {p.key: p.value for p in onnx.load(str(out / f"{NAME}.onnx")).metadata_props}

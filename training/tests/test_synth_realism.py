@@ -219,6 +219,41 @@ def test_shared_3d_error_is_constant_shared_across_views_and_truth_stays_true():
     np.testing.assert_allclose(deltas.std(axis=0), sd, rtol=0.15)
 
 
+def test_shared_offset_mean_is_the_table_mirrored_and_forward_is_the_body_front():
+    table = {"hip": [0.04, 0.01, -0.02], "ankle": [0.005, 0.03, 0.035]}
+    cfg = synth.corruption_config({"shared_offset_mean_m": table}, base=dataclasses.replace(CLEAN, noise_frac=(1e-7, 1e-7), min_sigma_px=1e-6))
+    assert cfg.shared_offset_mean_m == (("ankle", (0.005, 0.03, 0.035)), ("hip", (0.04, 0.01, -0.02)))
+    rng = np.random.default_rng(3)
+    joints = toy_window(rng)
+    cams = pinhole_rig(rng, joints)
+    cams, truth, obs, _ = synth.corrupt(rng, cams, joints, NAMES, cfg, fps=30.0)
+    np.testing.assert_allclose(truth, synth.project_views(cams, joints)[0])
+    uv = np.moveaxis(obs.keypoints, 1, 0)
+    X, ok = evaluate.weighted_dlt(cams, uv, np.ones_like(uv), np.moveaxis(obs.present, 1, 0))
+    assert ok.all()
+    axes = synth.body_axes(joints, NAMES)
+    lateral, up = axes[0], axes[2]
+    forward = np.cross(lateral, up)
+    assert forward @ [1.0, 0.0, 0.0] > 0.99  # the toy body faces +X, its walking direction
+    delta = (X - joints).mean(axis=0)  # (J, 3) in world
+    for k, name in enumerate(NAMES):
+        part = synth.joint_part(name)
+        if part not in table:
+            np.testing.assert_allclose(delta[k], 0.0, atol=1e-4)
+            continue
+        medial, fwd, rise = table[part]
+        towards_midline = -lateral if name.startswith("left") else lateral
+        np.testing.assert_allclose(delta[k], medial * towards_midline + fwd * forward + rise * up, atol=1e-4)
+
+
+def test_shared_offset_mean_table_is_validated():
+    with pytest.raises(ValueError, match="unknown shared_offset_mean_m part"):
+        synth.corruption_config({"shared_offset_mean_m": {"elbw": [0.0, 0.0, 0.0]}})
+    with pytest.raises(ValueError, match="3 finite numbers"):
+        synth.corruption_config({"shared_offset_mean_m": {"elbow": [0.0, 0.0]}})
+    assert synth.joint_offset_means(NAMES, ()) is None
+
+
 def test_body_axes():
     joints = toy_window(np.random.default_rng(0))
     axes = synth.body_axes(joints, NAMES)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -135,6 +136,10 @@ class CorruptionConfig:
     # constant over the window; ``shared_drift_sd_m``: a time-varying part with window
     # share ``shared_drift_window_share`` and AR coefficient ``shared_drift_phi`` per 0.1 s.
     shared_offset_sd_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # A fixed part of that shared error: the detector's own joint definition (where it puts
+    # a hip or an ankle against the mocap joint centre), as (part, (medial, forward, up))
+    # pairs in metres, mirrored between the left and right joints of a part; () = off.
+    shared_offset_mean_m: tuple[tuple[str, tuple[float, float, float]], ...] = ()
     shared_drift_sd_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     shared_drift_window_share: float = 0.0
     shared_drift_phi: float = 0.0  # per 0.1 s
@@ -284,6 +289,8 @@ def corruption_config(overrides: dict | None = None, joint_noise_factor: dict | 
             if bad:
                 raise ValueError(f"unknown {key} name(s) {bad}; known: {sorted(known)}")
             overrides[key] = tuple((str(k), float(v)) for k, v in pairs.items())
+    if "shared_offset_mean_m" in overrides:
+        overrides["shared_offset_mean_m"] = _offset_table(overrides["shared_offset_mean_m"])
     values = {}
     for key, value in overrides.items():
         default = getattr(base, key)
@@ -775,14 +782,54 @@ def body_axes(joints3d: np.ndarray, names) -> np.ndarray:
     return np.eye(3)
 
 
+def _offset_table(table) -> tuple[tuple[str, tuple[float, float, float]], ...]:
+    """``{part: [medial, forward, up]}`` (or pairs) as sorted pairs; unknown parts and
+    anything but three finite numbers raise ``ValueError``."""
+    pairs = dict(table)
+    bad = sorted(set(pairs) - set(JOINT_NOISE_FACTOR))
+    if bad:
+        raise ValueError(f"unknown shared_offset_mean_m part(s) {bad}; parts: {sorted(JOINT_NOISE_FACTOR)}")
+    out = []
+    for part, value in sorted(pairs.items()):
+        vector = tuple(float(v) for v in value)
+        if len(vector) != 3 or not all(math.isfinite(v) for v in vector):
+            raise ValueError(f"shared_offset_mean_m[{part}] must be 3 finite numbers (medial, forward, up in m), got {value!r}")
+        out.append((str(part), vector))
+    return tuple(out)
+
+
+def joint_offset_means(names, table) -> np.ndarray | None:
+    """(J, 3) fixed offsets in ``body_axes`` coordinates (lateral towards the left, the
+    ``cross(up, lateral)`` axis, up) from ``(part, (medial, forward, up))`` pairs, or None
+    for an empty table. Medial points to the body's midline: to the right for a left joint;
+    forward is ``cross(lateral, up)``, the opposite of the second body axis. Joints of no
+    listed part (the face) get none."""
+    if not table:
+        return None
+    parts = dict(table)
+    out = np.zeros((len(names), 3))
+    for k, name in enumerate(names):
+        part = joint_part(name)
+        if part not in parts:
+            continue
+        medial, forward, up = parts[part]
+        words = name.split("_")
+        side = -1.0 if "left" in words else (1.0 if "right" in words else 0.0)
+        out[k] = (side * medial, -forward, up)
+    return out
+
+
 def _shared_errors(rng, joints3d: np.ndarray, names, cfg: CorruptionConfig, fps: float) -> np.ndarray | None:
     """``joints3d`` plus the shared 3D error per joint (``CorruptionConfig.shared_*``), or None when off."""
     offset_sd = np.asarray(cfg.shared_offset_sd_m, dtype=float)
     drift_sd = np.asarray(cfg.shared_drift_sd_m, dtype=float)
-    if not offset_sd.any() and not drift_sd.any():
+    mean = joint_offset_means(names, cfg.shared_offset_mean_m)
+    if not offset_sd.any() and not drift_sd.any() and mean is None:
         return None
     n_frames, n_joints, _ = joints3d.shape
     delta = np.zeros((n_frames, n_joints, 3))
+    if mean is not None:
+        delta += mean[None]
     if offset_sd.any():
         delta += rng.normal(size=(1, n_joints, 3)) * offset_sd
     if drift_sd.any():
