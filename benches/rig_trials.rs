@@ -32,6 +32,9 @@ const VIEW_COUNTS: [usize; 2] = [4, 8];
 const BUMP_DEGREES: (f64, f64) = (1.0, 3.0);
 const BUMP_MM: (f64, f64) = (30.0, 100.0);
 const SEED: u64 = 18;
+/// The acceptance bounds on the refined camera: rotation (degrees), position (mm).
+const BOUND_DEG: f64 = 0.1;
+const BOUND_MM: f64 = 5.0;
 /// Trials per set that also refine every camera of the untouched rig.
 const DEFAULT_FULL_LIMIT: usize = 20;
 
@@ -97,6 +100,9 @@ struct Tally {
     bumped_ratio: Vec<f64>,
     reprojection_before: Vec<f64>,
     reprojection_after: Vec<f64>,
+    /// The refinement's stated sd of the bumped camera (NaN when not stated).
+    rotation_sd: Vec<f64>,
+    position_sd: Vec<f64>,
 }
 
 fn main() {
@@ -204,9 +210,11 @@ fn run_set(set: &BenchSet, views: usize, limit: usize, full_limit: usize) -> Tal
                     let from_believed =
                         refine_rig(&believed, &clip.frames, &named).expect("from the believed");
                     println!(
-                        "  cost before {:.1} after {:.1}; free={:?}; from truth: cost {:.1} -> {:.1}, error {:.3}° {:.1} mm; only bumped free from believed: cost {:.1}, error {:.3}° {:.1} mm",
+                        "  cost before {:.1} after {:.1}; free={:?}; stated sd {:?}° {:?} mm; from truth: cost {:.1} -> {:.1}, error {:.3}° {:.1} mm; only bumped free from believed: cost {:.1}, error {:.3}° {:.1} mm",
                         r.robust_cost_before, r.robust_cost_after,
                         r.changes.iter().filter(|c| c.refined).map(|c| c.camera.clone()).collect::<Vec<_>>(),
+                        r.changes[bumped].rotation_sd_deg,
+                        r.changes[bumped].position_sd,
                         from_truth.robust_cost_before, from_truth.robust_cost_after,
                         angle_deg(&from_truth.cameras[bumped], &truth[bumped]),
                         (from_truth.cameras[bumped].centre_in_world() - truth[bumped].centre_in_world()).norm(),
@@ -235,6 +243,13 @@ fn run_set(set: &BenchSet, views: usize, limit: usize, full_limit: usize) -> Tal
                 tally.position_error.push(
                     (r.cameras[bumped].centre_in_world() - truth[bumped].centre_in_world()).norm(),
                 );
+                let change = &r.changes[bumped];
+                tally
+                    .rotation_sd
+                    .push(change.rotation_sd_deg.unwrap_or(f64::NAN));
+                tally
+                    .position_sd
+                    .push(change.position_sd.unwrap_or(f64::NAN));
                 tally.reprojection_before.push(r.reprojection_px_before);
                 tally.reprojection_after.push(r.reprojection_px_after);
             }
@@ -242,6 +257,54 @@ fn run_set(set: &BenchSet, views: usize, limit: usize, full_limit: usize) -> Tal
         }
     }
     tally
+}
+
+/// Within the acceptance bounds; how the errors compare with the stated sd; and
+/// the same bounds on the trials whose stated sd allows them (at most half the
+/// bound: a 2-sd margin). Reads the tally before its vectors are sorted.
+fn precision_lines(t: &Tally) {
+    let rows: Vec<(f64, f64, f64, f64)> = (0..t.rotation_error.len())
+        .map(|i| {
+            (
+                t.rotation_error[i],
+                t.position_error[i],
+                t.rotation_sd[i],
+                t.position_sd[i],
+            )
+        })
+        .collect();
+    let within = |r: f64, p: f64| r <= BOUND_DEG && p <= BOUND_MM;
+    let count = rows.iter().filter(|(r, p, _, _)| within(*r, *p)).count();
+    println!(
+        "  within {BOUND_DEG}° and {BOUND_MM} mm: {count} of {}",
+        rows.len()
+    );
+    let stated: Vec<_> = rows.iter().filter(|row| row.3.is_finite()).collect();
+    let mut position_sd: Vec<f64> = stated.iter().map(|row| row.3).collect();
+    let mut rotation_sd: Vec<f64> = stated.iter().map(|row| row.2).collect();
+    let (s50, s95, _) = spread(&mut position_sd);
+    let (o50, o95, _) = spread(&mut rotation_sd);
+    let inside = |k: f64| {
+        stated
+            .iter()
+            .filter(|(r, p, rs, ps)| *r <= k * rs && *p <= k * ps)
+            .count()
+    };
+    println!(
+        "  stated sd of the bumped camera ({} trials): rotation p50 {o50:.4}° p95 {o95:.4}°, position p50 {s50:.2} p95 {s95:.2} mm; errors within 2 sd on both: {}, within 3 sd: {}",
+        stated.len(),
+        inside(2.0),
+        inside(3.0)
+    );
+    let allowed: Vec<_> = stated
+        .iter()
+        .filter(|(_, _, rs, ps)| *rs <= 0.5 * BOUND_DEG && *ps <= 0.5 * BOUND_MM)
+        .collect();
+    println!(
+        "  where the stated sd is at most half the bounds ({} trials): within {BOUND_DEG}° and {BOUND_MM} mm: {}",
+        allowed.len(),
+        allowed.iter().filter(|(r, p, _, _)| within(*r, *p)).count()
+    );
 }
 
 fn report(path: &std::path::Path, views: usize, t: &mut Tally) {
@@ -265,19 +328,10 @@ fn report(path: &std::path::Path, views: usize, t: &mut Tally) {
         let p5 = t.bumped_ratio[(t.bumped_ratio.len() - 1) / 20];
         println!("  bumped camera's systematic error in sigma: lowest {lowest:.2}, p5 {p5:.2}, median {:.2}", t.bumped_ratio[t.bumped_ratio.len() / 2]);
     }
+    precision_lines(t);
     let (r50, r95, rmax) = spread(&mut t.rotation_error);
     let (p50, p95, pmax) = spread(&mut t.position_error);
     println!("  after refinement: rotation error p50 {r50:.4}° p95 {r95:.4}° max {rmax:.4}°; position error p50 {p50:.2} p95 {p95:.2} max {pmax:.2} mm");
-    let within = t
-        .rotation_error
-        .iter()
-        .zip(&t.position_error)
-        .filter(|(r, p)| **r <= 0.1 && **p <= 5.0)
-        .count();
-    println!(
-        "  within 0.1° and 5 mm: {within} of {}",
-        t.rotation_error.len()
-    );
     let (b50, _, _) = spread(&mut t.reprojection_before);
     let (a50, _, _) = spread(&mut t.reprojection_after);
     println!(

@@ -142,13 +142,27 @@ pub fn summary_lines(
                 h.mean_offset_px[1],
                 h.spread_px,
                 if c.refined {
-                    format!("  → refined: {:.3}°, {:.4} {units}, focal {:+.2} %", c.rotation_deg, c.position, c.focal_percent)
+                    format!(
+                        "  → refined: {:.3}°, {:.4} {units}, focal {:+.2} %{}",
+                        c.rotation_deg,
+                        c.position,
+                        c.focal_percent,
+                        precision_note(c, units)
+                    )
                 } else {
                     String::new()
                 }
             )
         })
         .collect()
+}
+
+/// `" (sd 0.012°, 3.1 mm)"` where the refinement stated its precision.
+fn precision_note(change: &CameraChange, units: &str) -> String {
+    match (change.rotation_sd_deg, change.position_sd) {
+        (Some(rotation), Some(position)) => format!(" (sd {rotation:.3}°, {position:.1} {units})"),
+        _ => String::new(),
+    }
 }
 
 /// A clip from a JSON file of 2D: a `/v1/triangulate` request body (its cameras

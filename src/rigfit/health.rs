@@ -26,6 +26,12 @@ pub const OFF_RATIO: f64 = 2.0;
 pub const SUSPECT_RATIO: f64 = 1.0;
 /// χ² (6 degrees of freedom) a pose error must exceed to count at all: p = 10⁻⁶.
 pub const CHI2_SIGNIFICANT: f64 = 35.89;
+/// A track is left out of a camera's test when another camera's keypoint misses
+/// the point triangulated without the tested camera by more than this (|z|² in
+/// sigma: 5 sigma), so gross 2D errors of the others do not show as a pose error
+/// of the tested camera. A camera that is off fails it everywhere: the others
+/// are judged again once it is left out.
+pub const GATE_CHI2: f64 = 25.0;
 /// IRLS passes of the pose-error fit.
 const FIT_ITERATIONS: usize = 10;
 /// Ridge on the pose-error normal equations, relative to their diagonal.
@@ -235,6 +241,9 @@ fn residual_of(
     let sighting = track.sightings.iter().find(|s| s.camera == tested)?;
     let (point, information) =
         solve_point(cameras, track, |c| c != tested && !excluded[c], None, None)?;
+    if !consistent_elsewhere(cameras, track, &point, |c| c != tested && !excluded[c]) {
+        return None;
+    }
     let point_covariance = information.try_inverse()?;
     let camera = &cameras[tested];
     let (predicted, d_world, d_camera) = projection(camera, &point)?;
@@ -252,6 +261,22 @@ fn residual_of(
         whitened_jacobian: whitening * pose_jacobian,
         from_centre: sighting.pixel - Vector2::new(intrinsics.cx, intrinsics.cy),
         sd_px: (0.5 * covariance.trace()).sqrt(),
+    })
+}
+
+/// Whether every keypoint of the cameras `used` lies within `GATE_CHI2` of the
+/// point they triangulate: a track with a gross 2D error in another camera (a
+/// swap, an occlusion guess, a wrong person) says nothing about the tested one.
+fn consistent_elsewhere(
+    cameras: &[Camera],
+    track: &Track,
+    point: &Vector3<f64>,
+    used: impl Fn(usize) -> bool,
+) -> bool {
+    track.sightings.iter().filter(|s| used(s.camera)).all(|s| {
+        projection(&cameras[s.camera], point).is_some_and(|(pixel, _, _)| {
+            (s.pixel - pixel).component_div(&s.sigma).norm_squared() <= GATE_CHI2
+        })
     })
 }
 
@@ -333,6 +358,7 @@ fn residual_pattern(residuals: &[Residual], weights: &[f64]) -> (Vector2<f64>, f
 #[cfg(test)]
 mod tests {
     use super::super::testing::*;
+    use super::super::Sighting;
     use super::*;
 
     fn verdicts(health: &[CameraHealth]) -> Vec<Verdict> {
@@ -349,6 +375,48 @@ mod tests {
             assert!(h.ratio < 0.2, "{h:?}");
             assert!((h.noise_scale - 1.0).abs() < 0.2, "{h:?}");
         }
+    }
+
+    #[test]
+    fn a_track_another_camera_misses_by_over_5_sigma_is_left_out() {
+        let cameras = ring(4);
+        let point = Vector3::new(100.0, -200.0, 900.0);
+        let sigma = Vector2::new(3.0, 3.0);
+        let sightings = |miss_px: f64| Track {
+            frame: 0,
+            sightings: (0..4)
+                .map(|camera| {
+                    let pixel = cameras[camera].project(&point).expect("in front");
+                    let shift = if camera == 2 { miss_px } else { 0.0 };
+                    Sighting {
+                        camera,
+                        pixel: pixel + Vector2::new(shift, 0.0),
+                        sigma,
+                    }
+                })
+                .collect(),
+        };
+        let others = |c: usize| c != 0;
+        // 4.9 sigma off in cam02: kept; 5.1 sigma: left out of cam00's test.
+        assert!(consistent_elsewhere(
+            &cameras,
+            &sightings(14.7),
+            &point,
+            others
+        ));
+        assert!(!consistent_elsewhere(
+            &cameras,
+            &sightings(15.3),
+            &point,
+            others
+        ));
+        // The tested camera's own miss is its evidence, not a reason to drop the track.
+        assert!(consistent_elsewhere(
+            &cameras,
+            &sightings(15.3),
+            &point,
+            |c| c != 2
+        ));
     }
 
     #[test]

@@ -12,6 +12,12 @@
 //! rig; when fewer than two stay fixed, the refined rig is mapped back by the
 //! similarity that best aligns its camera centres with the original ones. A
 //! refinement that does not lower the robust cost changes nothing.
+//!
+//! By default only flagged cameras move, and one at a time, worst first, each
+//! further one only if it is still flagged once the previous ones are put back.
+//! Every moved camera comes with the standard deviation of its new pose (the
+//! robust sandwich covariance of the estimate), so a far camera's weakly
+//! determined rotation-versus-sideways-shift is stated, not hidden.
 
 // NaN-aware guards: `!(x < bound)` is true for NaN on purpose.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
@@ -80,6 +86,22 @@ pub struct CameraChange {
     pub position: f64,
     /// Change of its focal length, percent.
     pub focal_percent: f64,
+    /// Standard deviation of its refined orientation about the least determined
+    /// axis, degrees: the robust (sandwich) covariance of the estimate from the
+    /// keypoints' residuals, 3D points eliminated. Absent for a camera that did not move, and when fewer than two
+    /// cameras stay fixed (the gauge is then a similarity, not the rig).
+    pub rotation_sd_deg: Option<f64>,
+    /// The same for its centre along the least determined direction, rig units. A
+    /// camera far from the person has a rotation and a sideways shift that nearly
+    /// cancel over the body's depth: this is where its refinement is least sure.
+    pub position_sd: Option<f64>,
+}
+
+/// Standard deviations of one refined camera's pose (see `CameraChange`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct PosePrecision {
+    rotation_sd_deg: f64,
+    position_sd: f64,
 }
 
 /// The result of a refinement.
@@ -151,7 +173,7 @@ pub fn refine_rig(
         cameras: cameras.to_vec(),
         applied: false,
         reason: Some(reason),
-        changes: changes_of(cameras, cameras, &free),
+        changes: changes_of(cameras, cameras, &free, &[]),
         health_before: health_before.clone(),
         health_after,
         robust_cost_before: cost_before,
@@ -167,16 +189,90 @@ pub fn refine_rig(
             health_before.clone(),
         ));
     }
-    let anchors: Vec<bool> = (0..cameras.len()).map(|c| !free.contains(&c)).collect();
+    // Flagged cameras are freed one at a time, worst first: a camera that is off
+    // biases the points the others are judged by, so a neighbour can look flagged
+    // until the worst one is put back; it moves only if it is still flagged then.
+    let mut moving = match options.free {
+        FreeCameras::Flagged => vec![worst_of(&health_before, &free)],
+        _ => free.clone(),
+    };
+    let adjusted = loop {
+        let adjusted = adjusted_rig(cameras, &tracks, &points, &moving, options.focal)?;
+        let pending: Vec<usize> = free
+            .iter()
+            .copied()
+            .filter(|c| !moving.contains(c) && adjusted.health[*c].is_flagged())
+            .collect();
+        if pending.is_empty() {
+            break adjusted;
+        }
+        moving.push(worst_of(&adjusted.health, &pending));
+    };
+    if !(adjusted.cost < cost_before) {
+        return Ok(unchanged(
+            format!(
+                "the refinement does not lower the robust cost ({:.1} vs {cost_before:.1})",
+                adjusted.cost
+            ),
+            health_before.clone(),
+        ));
+    }
+    Ok(Refinement {
+        changes: changes_of(cameras, &adjusted.cameras, &moving, &adjusted.precision),
+        cameras: adjusted.cameras,
+        applied: true,
+        reason: None,
+        health_before,
+        health_after: adjusted.health,
+        robust_cost_before: cost_before,
+        robust_cost_after: adjusted.cost,
+        reprojection_px_before: reprojection_before,
+        reprojection_px_after: adjusted.reprojection_px,
+        frames: frame_count,
+        observations,
+    })
+}
+
+/// The flagged camera with the largest systematic error (in sigma).
+fn worst_of(health: &[CameraHealth], candidates: &[usize]) -> usize {
+    candidates
+        .iter()
+        .copied()
+        .max_by(|a, b| health[*a].ratio.total_cmp(&health[*b].ratio))
+        .unwrap_or(0)
+}
+
+/// One bundle adjustment with `moving` free, and what it leads to.
+struct Adjusted {
+    cameras: Vec<Camera>,
+    cost: f64,
+    reprojection_px: f64,
+    health: Vec<CameraHealth>,
+    /// Per camera; `None` for the fixed ones.
+    precision: Vec<Option<PosePrecision>>,
+}
+
+/// The rig after adjusting the `moving` cameras from `cameras` (each resected
+/// against the fixed ones first when at least two stay fixed), mapped back to the
+/// original gauge when fewer than two stay fixed, with its cost and health.
+fn adjusted_rig(
+    cameras: &[Camera],
+    tracks: &[Track],
+    points: &[Option<Vector3<f64>>],
+    moving: &[usize],
+    focal: bool,
+) -> Result<Adjusted, RigFitError> {
+    let anchors: Vec<bool> = (0..cameras.len()).map(|c| !moving.contains(&c)).collect();
+    let anchored = anchors.iter().filter(|a| **a).count() >= 2;
     let mut start = cameras.to_vec();
-    if anchors.iter().filter(|a| **a).count() >= 2 {
-        for &camera in &free {
-            start[camera] = resected(&start, &tracks, camera, &anchors)?;
+    if anchored {
+        for &camera in moving {
+            start[camera] = resected(&start, tracks, camera, &anchors)?;
         }
     }
-    let points = robust_points(&start, &tracks, Some(&points));
-    let (mut refined, mut points) = adjust(&start, &tracks, points, &free, options.focal)?;
-    if free.len() + 2 > cameras.len() {
+    let points = robust_points(&start, tracks, Some(points));
+    let (mut refined, mut points) = adjust(&start, tracks, points, moving, focal)?;
+    if !anchored {
         let similarity = Similarity::aligning(&refined, cameras);
         refined = refined
             .iter()
@@ -187,29 +283,78 @@ pub fn refine_rig(
             .map(|p| p.map(|p| similarity.apply(&p)))
             .collect();
     }
-    let points = robust_points(&refined, &tracks, Some(&points));
-    let (cost_after, reprojection_after) = cost_of(&refined, &tracks, &points);
-    let health_after = health_of_tracks(&refined, &tracks);
-    if !(cost_after < cost_before) {
-        return Ok(unchanged(
-            format!("the refinement does not lower the robust cost ({cost_after:.1} vs {cost_before:.1})"),
-            health_before.clone(),
-        ));
-    }
-    Ok(Refinement {
-        changes: changes_of(cameras, &refined, &free),
+    let points = robust_points(&refined, tracks, Some(&points));
+    let (cost, reprojection_px) = cost_of(&refined, tracks, &points);
+    let precision = if anchored {
+        pose_precision(&refined, tracks, &points, moving, focal)?
+    } else {
+        vec![None; cameras.len()]
+    };
+    Ok(Adjusted {
+        health: health_of_tracks(&refined, tracks),
         cameras: refined,
-        applied: true,
-        reason: None,
-        health_before,
-        health_after,
-        robust_cost_before: cost_before,
-        robust_cost_after: cost_after,
-        reprojection_px_before: reprojection_before,
-        reprojection_px_after: reprojection_after,
-        frames: frame_count,
-        observations,
+        cost,
+        reprojection_px,
+        precision,
     })
+}
+
+/// Standard deviations of the `moving` cameras' poses at `cameras`: the robust
+/// (sandwich) covariance `A⁻¹ B A⁻¹` of the Student-t M-estimate, with `A` the
+/// projected (points eliminated) information at the current IRLS weights and `B`
+/// the spread of the tracks' scores, so residuals wider or heavier-tailed than
+/// their sigma widen it and the down-weighting of good keypoints is paid for.
+fn pose_precision(
+    cameras: &[Camera],
+    tracks: &[Track],
+    points: &[Option<Vector3<f64>>],
+    moving: &[usize],
+    focal: bool,
+) -> Result<Vec<Option<PosePrecision>>, RigFitError> {
+    let mut precision = vec![None; cameras.len()];
+    let weights = irls_weights(cameras, tracks, points);
+    let problem = Projected::new(
+        cameras.to_vec(),
+        tracks,
+        &weights,
+        points.to_vec(),
+        moving,
+        focal,
+    )?;
+    let (Some(jacobian), Some(residuals)) = (problem.jacobian(), problem.residuals()) else {
+        return Ok(precision);
+    };
+    let Some(inverse) = (jacobian.transpose() * &jacobian).try_inverse() else {
+        return Ok(precision);
+    };
+    let mut scores = DMatrix::zeros(inverse.nrows(), inverse.ncols());
+    let mut row = 0;
+    for track in tracks {
+        let rows = 2 * track.sightings.len();
+        let score = jacobian.rows(row, rows).transpose() * residuals.rows(row, rows);
+        scores += &score * score.transpose();
+        row += rows;
+    }
+    let covariance = &inverse * scores * &inverse;
+    let largest_sd = |start: usize| {
+        let block = covariance.view((start, start), (3, 3));
+        Matrix3::from_iterator(block.iter().copied())
+            .symmetric_eigenvalues()
+            .max()
+            .max(0.0)
+            .sqrt()
+    };
+    for (camera, slot) in problem.slot.iter().enumerate() {
+        if let Some(slot) = slot {
+            let start = slot * problem.per_camera;
+            precision[camera] = Some(PosePrecision {
+                rotation_sd_deg: largest_sd(start).to_degrees(),
+                // The centre moves by −Rᵀτ to first order: the same spread as τ.
+                position_sd: largest_sd(start + 3),
+            });
+        }
+    }
+    Ok(precision)
 }
 
 fn free_cameras(
@@ -275,7 +420,12 @@ fn cost_of(cameras: &[Camera], tracks: &[Track], points: &[Option<Vector3<f64>>]
     (cost, error / count.max(1) as f64)
 }
 
-fn changes_of(original: &[Camera], refined: &[Camera], free: &[usize]) -> Vec<CameraChange> {
+fn changes_of(
+    original: &[Camera],
+    refined: &[Camera],
+    free: &[usize],
+    precision: &[Option<PosePrecision>],
+) -> Vec<CameraChange> {
     original
         .iter()
         .zip(refined)
@@ -291,6 +441,12 @@ fn changes_of(original: &[Camera], refined: &[Camera], free: &[usize]) -> Vec<Ca
                     .to_degrees(),
                 position: (after.centre_in_world() - before.centre_in_world()).norm(),
                 focal_percent: 100.0 * (after.intrinsics().fx / before.intrinsics().fx - 1.0),
+                rotation_sd_deg: precision
+                    .get(i)
+                    .copied()
+                    .flatten()
+                    .map(|p| p.rotation_sd_deg),
+                position_sd: precision.get(i).copied().flatten().map(|p| p.position_sd),
             }
         })
         .collect()
@@ -793,6 +949,38 @@ mod tests {
         }
         assert!(result.robust_cost_after < result.robust_cost_before);
         assert!(result.reprojection_px_after < result.reprojection_px_before);
+        let change = &result.changes[1];
+        let (Some(rotation_sd), Some(position_sd)) = (change.rotation_sd_deg, change.position_sd)
+        else {
+            panic!("a moved camera states its precision: {change:?}");
+        };
+        assert!(rotation_sd > 0.0 && position_sd > 0.0, "{change:?}");
+        assert!(
+            angle_between(refined, &truth[1]) <= 3.0 * rotation_sd && moved <= 3.0 * position_sd,
+            "the error is within 3 stated sd: {change:?}, {moved} mm"
+        );
+        assert!(
+            result.changes[0].position_sd.is_none(),
+            "fixed cameras state none"
+        );
+    }
+
+    #[test]
+    fn twice_the_noise_doubles_the_stated_precision() {
+        let truth = ring(4);
+        let frames = observe(&truth, &motion(120, 17), 3.0, 0.0, &mut Rng(4));
+        let sd = |frames: &[Vec<ViewKeypoints>]| {
+            let options = RefineOptions {
+                free: FreeCameras::Named(vec!["cam02".into()]),
+                focal: false,
+            };
+            let result = refine_rig(&truth, frames, &options).expect("refined");
+            result.changes[2].position_sd.expect("stated")
+        };
+        let noisy = observe(&truth, &motion(120, 17), 6.0, 0.0, &mut Rng(4));
+        let (quiet, loud) = (sd(&frames), sd(&noisy));
+        // Twice the pixel noise, twice the sd (the information scales with 1/σ²).
+        assert!((loud / quiet - 2.0).abs() < 0.2, "{quiet} vs {loud}");
     }
 
     #[test]
@@ -810,6 +998,10 @@ mod tests {
         for change in &result.changes {
             assert!(change.rotation_deg < 0.08, "{change:?}");
             assert!(change.position < 4.0, "{change:?}");
+            assert!(
+                change.position_sd.is_none(),
+                "no precision without two fixed cameras (the gauge is a similarity)"
+            );
         }
         let flagged = refine_rig(&truth, &frames, &RefineOptions::default()).expect("refined");
         assert!(!flagged.applied);
