@@ -157,10 +157,10 @@ pub fn summary_lines(
         .collect()
 }
 
-/// `" (sd 0.012°, 3.1 mm)"` where the refinement stated its precision.
+/// `" (sd 0.058°, 0.0123 m)"` where the refinement stated its precision.
 fn precision_note(change: &CameraChange, units: &str) -> String {
     match (change.rotation_sd_deg, change.position_sd) {
-        (Some(rotation), Some(position)) => format!(" (sd {rotation:.3}°, {position:.1} {units})"),
+        (Some(rotation), Some(position)) => format!(" (sd {rotation:.3}°, {position:.4} {units})"),
         _ => String::new(),
     }
 }
