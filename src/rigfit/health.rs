@@ -239,9 +239,9 @@ fn residual_of(
     excluded: &[bool],
 ) -> Option<Residual> {
     let sighting = track.sightings.iter().find(|s| s.camera == tested)?;
-    let (point, information) =
-        solve_point(cameras, track, |c| c != tested && !excluded[c], None, None)?;
-    if !consistent_elsewhere(cameras, track, &point, |c| c != tested && !excluded[c]) {
+    let others = |c: usize| c != tested && !excluded[c];
+    let (point, information) = solve_point(cameras, track, others, None, None)?;
+    if !consistent_elsewhere(cameras, track, &point, others) {
         return None;
     }
     let point_covariance = information.try_inverse()?;

@@ -433,6 +433,7 @@ fn changes_of(
         .map(|(i, (before, after))| {
             let relative = after.rotation_camera_from_world()
                 * before.rotation_camera_from_world().transpose();
+            let stated = precision.get(i).copied().flatten();
             CameraChange {
                 camera: before.name().to_string(),
                 refined: free.contains(&i),
@@ -441,12 +442,8 @@ fn changes_of(
                     .to_degrees(),
                 position: (after.centre_in_world() - before.centre_in_world()).norm(),
                 focal_percent: 100.0 * (after.intrinsics().fx / before.intrinsics().fx - 1.0),
-                rotation_sd_deg: precision
-                    .get(i)
-                    .copied()
-                    .flatten()
-                    .map(|p| p.rotation_sd_deg),
-                position_sd: precision.get(i).copied().flatten().map(|p| p.position_sd),
+                rotation_sd_deg: stated.map(|p| p.rotation_sd_deg),
+                position_sd: stated.map(|p| p.position_sd),
             }
         })
         .collect()

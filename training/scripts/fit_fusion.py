@@ -51,12 +51,9 @@ def coverage_at(binary: Path, models: Path, calibration: Path, factor: float, si
     return {path: float(found[path]) for path in PATHS}
 
 
-def smallest_reaching(table: dict[str, float], target: float) -> float | None:
-    """The smallest factor of ``{label: share}`` whose share reaches ``target``."""
-    for key, share in sorted(table.items(), key=lambda kv: float(kv[0][2:])):
-        if share >= target:
-            return float(key[2:])
-    return None
+def smallest_reaching(table: dict[float, float], target: float) -> float | None:
+    """The smallest factor of ``{factor: share}`` whose share reaches ``target``."""
+    return next((factor for factor, share in sorted(table.items()) if share >= target), None)
 
 
 def main() -> int:
@@ -73,11 +70,11 @@ def main() -> int:
     args = ap.parse_args()
     if not args.set.is_file():
         sys.exit(f"fit_fusion: no calibration set {args.set} (make it: .venv/bin/python training/scripts/make_bench_sets.py)")
-    tables: dict[str, dict[str, float]] = {path: {} for path in PATHS}
+    tables: dict[str, dict[float, float]] = {path: {} for path in PATHS}
     for factor in sorted(set(args.grid)):
         shares = coverage_at(args.bin, args.models, args.set, factor, args.sigma_scale)
         for path, share in shares.items():
-            tables[path][label(factor)] = round(share, 4)
+            tables[path][factor] = round(share, 4)
         print(f"K={factor:g}: " + ", ".join(f"{p} {s:.3f}" for p, s in shares.items()), flush=True)
     chosen = {}
     for path, key in PATHS.items():
@@ -94,7 +91,7 @@ def main() -> int:
             "command": "training/scripts/fit_fusion.py: upose3d eval --set <set> --scaling-dir none --methods upose3d,upose3d+temporal "
                        "--compiler-covariance-scale K --compiler-temporal-covariance-scale K for K in the grid (trajectories with acceleration_sd auto)",
             "criterion": f"the smallest K on the grid whose 95 % ellipsoids hold {args.target:g} of the true joints (chi-square, 3 dof), per path",
-            "fraction_within_chi2_95": tables,
+            "fraction_within_chi2_95": {path: {label(f): share for f, share in table.items()} for path, table in tables.items()},
             "why_two_factors": "the trajectory prior adds temporal evidence on top of what the compiler already drew from the same frames",
             "model": args.describe,
         },
