@@ -103,3 +103,39 @@ def test_fitted_preset_loads():
     cfg = TR.merge_config(TR.PRESETS["shipped"], json.loads(PRESET.read_text()))
     cc = TR.synth_config(cfg).corruption
     assert cc != synth.CorruptionConfig() and cc.joint_noise_factor
+
+
+def test_corruption_mix_shares_and_configs():
+    data = TR.DataConfig(
+        corruption={"swap_probability": 0.02},
+        corruption_mix=[{"weight": 0.25, "corruption": {}}, {"weight": 0.15, "corruption": {"bad_view_probability": 0.5}}],
+    )
+    mixed = data.mixed_corruption_configs()
+    assert [round(w, 6) for w, _ in mixed] == [0.6, 0.25, 0.15]
+    assert mixed[0][1].swap_probability == 0.02  # data.corruption comes first, with the rest
+    assert mixed[1][1] == synth.CorruptionConfig()  # a mix entry overrides the defaults, not data.corruption
+    assert mixed[2][1].bad_view_probability == 0.5 and mixed[2][1].swap_probability == synth.CorruptionConfig().swap_probability
+    assert TR.DataConfig().mixed_corruption_configs() == [(1.0, synth.CorruptionConfig())]
+
+
+@pytest.mark.parametrize(
+    "mix, match",
+    [
+        ([{"weight": 0.6}, {"weight": 0.5}], "sum to < 1"),
+        ([{"weight": 0.0}], "positive"),
+        ([{"weight": 0.2, "corruptions": {}}], "unknown data.corruption_mix key"),
+        ([{"weight": 0.2, "corruption": {"swap_prob": 0.1}}], "unknown corruption override"),
+    ],
+)
+def test_bad_corruption_mix_fails_at_load(mix, match):
+    with pytest.raises(ValueError, match=match):
+        TR.DataConfig(corruption_mix=mix)
+
+
+def test_corruption_mix_round_trips_through_config_json(tmp_path):
+    cfg = TR.merge_config(TR.PRESETS["shipped"], {"data": {"corruption_mix": [{"weight": 0.3, "corruption": {"swap_probability": 0.2}}]}})
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(cfg.to_dict()))
+    back = TR.TrainConfig.from_dict(json.loads(path.read_text()))
+    assert back.data.mixed_corruption_configs() == cfg.data.mixed_corruption_configs()
+    assert back.data.mixed_corruption_configs()[1][1].swap_probability == 0.2

@@ -986,11 +986,13 @@ class SynthDataset:
                 raise FileNotFoundError("no mocap files found for split " + self.split)
         return self._clips
 
-    def sample(self, rng: np.random.Generator, n_views: int | None = None) -> SynthSample:
+    def sample(self, rng: np.random.Generator, n_views: int | None = None, config: SynthConfig | None = None) -> SynthSample:
+        """A sample of a random clip (weighted by length), with ``config`` (default: the
+        dataset's)."""
         clips = self._load()
         weights = np.array([c.num_frames for c in clips], dtype=float)
         clip = clips[int(rng.choice(len(clips), p=weights / weights.sum()))]
-        return sample_from_clip(rng, clip, self.config, n_views)
+        return sample_from_clip(rng, clip, self.config if config is None else config, n_views)
 
 
 def window_frames(rng: np.random.Generator, n_frames: int, fps: float, cfg: SynthConfig) -> tuple[int, int]:

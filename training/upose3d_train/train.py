@@ -94,15 +94,39 @@ class DataConfig:
     # Frame rates the windows are resampled to (``synth.SynthConfig.target_fps``, one drawn
     # per sample); empty = the synth default.
     target_fps: tuple[float, ...] = ()
+    # Other corruption mixes drawn in place of ``corruption`` for a share of the training
+    # samples: ``[{"weight": w, "corruption": {...}, "joint_noise_factor": {...}}, ...]``,
+    # each a full set of overrides of the synth defaults (``{}`` = the defaults), the
+    # weights summing to < 1; ``corruption`` takes the rest. Validation uses ``corruption``
+    # alone, so its figures stay comparable with runs without a mix. Empty = no extra draw.
+    corruption_mix: tuple[dict, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "target_fps", tuple(float(f) for f in self.target_fps))
         if any(f <= 0 for f in self.target_fps):
             raise ValueError(f"data.target_fps must be positive, got {list(self.target_fps)}")
+        object.__setattr__(self, "corruption_mix", tuple(dict(m) for m in self.corruption_mix))
         self.corruption_config()  # unknown keys fail at load time, not in a data worker
+        self.mixed_corruption_configs()
 
     def corruption_config(self) -> synth.CorruptionConfig:
         return synth.corruption_config(self.corruption, self.joint_noise_factor)
+
+    def mixed_corruption_configs(self) -> list[tuple[float, synth.CorruptionConfig]]:
+        """(share, config) of every training corruption mix, ``corruption`` first."""
+        mixed = []
+        for entry in self.corruption_mix:
+            unknown = sorted(set(entry) - {"weight", "corruption", "joint_noise_factor"})
+            if unknown:
+                raise ValueError(f"unknown data.corruption_mix key(s) {unknown}")
+            weight = float(entry.get("weight", 0.0))
+            if not weight > 0.0:
+                raise ValueError(f"data.corruption_mix weights must be positive, got {weight}")
+            mixed.append((weight, synth.corruption_config(entry.get("corruption"), entry.get("joint_noise_factor"))))
+        rest = 1.0 - sum(w for w, _ in mixed)
+        if rest <= 0.0:
+            raise ValueError(f"data.corruption_mix weights must sum to < 1, got {1.0 - rest:.3f}")
+        return [(rest, self.corruption_config())] + mixed
 
 
 @dataclass(frozen=True)
@@ -270,9 +294,20 @@ class BatchStream(torch.utils.data.IterableDataset):
         self.seed = seed
         self.dataset = synth.SynthDataset(split=mocap.TRAIN, config=synth_config(cfg))
         self.pools: dict[int, collections.deque] = {}
+        mixed = cfg.data.mixed_corruption_configs()
+        self.mix_shares = np.array([w for w, _ in mixed])
+        self.mix_configs = [dataclasses.replace(self.dataset.config, corruption=c) for _, c in mixed]
+
+    def synth_config_for_sample(self, rng: np.random.Generator) -> synth.SynthConfig:
+        """The synth config of the next sample: ``data.corruption``'s, or one of the mix
+        drawn by its share (no draw without a mix, so such runs keep their exact stream)."""
+        if len(self.mix_configs) == 1:
+            return self.mix_configs[0]
+        return self.mix_configs[int(rng.choice(len(self.mix_configs), p=self.mix_shares))]
 
     def fresh(self, rng: np.random.Generator, n_views: int) -> Window:
-        return window_from_sample(self.dataset.sample(rng, n_views), self.cfg.data.target_limit)
+        sample = self.dataset.sample(rng, n_views, self.synth_config_for_sample(rng))
+        return window_from_sample(sample, self.cfg.data.target_limit)
 
     def batch(self, rng: np.random.Generator) -> dict[str, torch.Tensor]:
         data = self.cfg.data
