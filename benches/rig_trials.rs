@@ -24,7 +24,7 @@ use upose3d::camera::Camera;
 use upose3d::eval::BenchSet;
 use upose3d::pipeline::validate;
 use upose3d::rigfit::{
-    camera_health, moved_camera, refine_rig, FreeCameras, RefineOptions, Verdict,
+    camera_health, moved_camera, refine_rig, FreeCameras, RefineOptions, Verdict, OFF_RATIO,
 };
 use upose3d::schema::{TriangulateOptions, TriangulateRequest};
 
@@ -100,6 +100,9 @@ struct Tally {
     bumped_ratio: Vec<f64>,
     reprojection_before: Vec<f64>,
     reprojection_after: Vec<f64>,
+    /// Per trial: how far the bump moves the bumped camera's true keypoints in
+    /// its image (RMS, in the trial's keypoint sigma), and whether it was `off`.
+    visible_bump: Vec<(f64, bool)>,
     /// The refinement's stated sd of the bumped camera (NaN when not stated).
     rotation_sd: Vec<f64>,
     position_sd: Vec<f64>,
@@ -229,6 +232,10 @@ fn run_set(set: &BenchSet, views: usize, limit: usize, full_limit: usize) -> Tal
             Ok(r) => {
                 let verdict = r.health_before[bumped].verdict;
                 tally.bumped_off += usize::from(verdict == Verdict::Off);
+                tally.visible_bump.push((
+                    visible_displacement(sample, &truth[bumped], &believed[bumped], bumped),
+                    verdict == Verdict::Off,
+                ));
                 tally.bumped_ratio.push(r.health_before[bumped].ratio);
                 tally.bumped_flagged += usize::from(r.health_before[bumped].is_flagged());
                 tally.others_flagged += r
@@ -257,6 +264,40 @@ fn run_set(set: &BenchSet, views: usize, limit: usize, full_limit: usize) -> Tal
         }
     }
     tally
+}
+
+/// RMS over the frames and joints in its image of how far the believed camera
+/// puts the true 3D joints from where the true camera does, over the median
+/// sigma of the camera's reported keypoints: what any test from this camera's
+/// images can see of the bump, in the units of the verdict's ratio.
+fn visible_displacement(
+    sample: &upose3d::eval::BenchSample,
+    truth: &Camera,
+    believed: &Camera,
+    view: usize,
+) -> f64 {
+    let mut squared = Vec::new();
+    for frame in &sample.joints3d_mm {
+        for joint in frame {
+            let point = Vector3::from(*joint);
+            if let (Ok(a), Ok(b)) = (truth.project(&point), believed.project(&point)) {
+                if truth.contains_pixel(&a) {
+                    squared.push((a - b).norm_squared());
+                }
+            }
+        }
+    }
+    let mut sigmas: Vec<f64> = sample
+        .frames
+        .iter()
+        .filter_map(|f| f.views.get(view)?.sigma.as_ref())
+        .flat_map(|s| s.iter().flatten().map(|[sx, sy]| 0.5 * (sx + sy)))
+        .collect();
+    sigmas.sort_by(f64::total_cmp);
+    match (squared.is_empty(), sigmas.get(sigmas.len() / 2)) {
+        (false, Some(sigma)) => (squared.iter().sum::<f64>() / squared.len() as f64).sqrt() / sigma,
+        _ => f64::NAN,
+    }
 }
 
 /// Within the acceptance bounds; how the errors compare with the stated sd; and
@@ -307,6 +348,28 @@ fn precision_lines(t: &Tally) {
     );
 }
 
+/// How visible the bumps were in their camera's images, and how often `off` was
+/// said where the bump moved the keypoints by at least the verdict's threshold.
+fn visibility_lines(t: &Tally) {
+    let mut visible: Vec<f64> = t.visible_bump.iter().map(|(v, _)| *v).collect();
+    let (v5, v50) = match visible.len() {
+        0 => return,
+        n => {
+            visible.sort_by(f64::total_cmp);
+            (visible[(n - 1) / 20], visible[n / 2])
+        }
+    };
+    let below = visible.iter().filter(|v| **v < OFF_RATIO).count();
+    let (seen, seen_off) = t
+        .visible_bump
+        .iter()
+        .filter(|(v, _)| *v >= OFF_RATIO)
+        .fold((0, 0), |(n, off), (_, o)| (n + 1, off + usize::from(*o)));
+    println!(
+        "  the bump as the bumped camera's images show it (RMS displacement of its true keypoints, in sigma): p5 {v5:.2}, median {v50:.2}; under the off threshold {OFF_RATIO} in {below} trials; off in {seen_off} of the {seen} trials at or above it"
+    );
+}
+
 fn report(path: &std::path::Path, views: usize, t: &mut Tally) {
     let n = t.trials.max(1) as f64;
     println!("{} ({views} cameras, {} trials)", path.display(), t.trials);
@@ -328,6 +391,7 @@ fn report(path: &std::path::Path, views: usize, t: &mut Tally) {
         let p5 = t.bumped_ratio[(t.bumped_ratio.len() - 1) / 20];
         println!("  bumped camera's systematic error in sigma: lowest {lowest:.2}, p5 {p5:.2}, median {:.2}", t.bumped_ratio[t.bumped_ratio.len() / 2]);
     }
+    visibility_lines(t);
     precision_lines(t);
     let (r50, r95, rmax) = spread(&mut t.rotation_error);
     let (p50, p95, pmax) = spread(&mut t.position_error);

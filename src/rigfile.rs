@@ -166,13 +166,17 @@ fn precision_note(change: &CameraChange, units: &str) -> String {
 }
 
 /// A clip from a JSON file of 2D: a `/v1/triangulate` request body (its cameras
-/// are replaced by `specs`) or a `upose3d run` result (`keypoints2d` with `sigma2d`).
+/// are replaced by `specs`), a `upose3d run` result (`keypoints2d` with `sigma2d`)
+/// or a multi-person one (`persons2d` with `persons_sigma2d`: every 3D person of a
+/// frame is one clip frame of the 2D persons it was made from).
 pub fn clip_from_json(path: &Path, specs: &[CameraSpec]) -> Result<Clip, RigFileError> {
     let bytes = std::fs::read(path).map_err(|e| input_error(path, e.to_string()))?;
     let value: Value =
         serde_json::from_slice(&bytes).map_err(|e| input_error(path, format!("not JSON: {e}")))?;
     let request = if value.get("keypoints2d").is_some() {
         request_from_take(path, &value, specs)?
+    } else if value.get("persons2d").is_some() {
+        request_from_persons_take(path, &value, specs)?
     } else {
         let mut request: TriangulateRequest = serde_json::from_value(value).map_err(|e| {
             input_error(
@@ -187,20 +191,32 @@ pub fn clip_from_json(path: &Path, specs: &[CameraSpec]) -> Result<Clip, RigFile
     Ok(validate(specs.to_vec(), &request)?)
 }
 
+/// A run result's field `name`, or the error that names it.
+fn take_field<'a>(path: &Path, take: &'a Value, name: &str) -> Result<&'a Value, RigFileError> {
+    take.get(name)
+        .ok_or_else(|| input_error(path, format!("no `{name}`")))
+}
+
+/// A run result's joint names and camera names.
+fn joints_and_cameras(
+    path: &Path,
+    take: &Value,
+) -> Result<(Vec<String>, Vec<String>), RigFileError> {
+    let strings = |name: &str| -> Result<Vec<String>, RigFileError> {
+        serde_json::from_value(take_field(path, take, name)?.clone())
+            .map_err(|e| input_error(path, format!("{name}: {e}")))
+    };
+    Ok((strings("joints")?, strings("cameras")?))
+}
+
 /// The `/v1/triangulate` request of a `upose3d run` result, its cameras matched by name.
 fn request_from_take(
     path: &Path,
     take: &Value,
     specs: &[CameraSpec],
 ) -> Result<TriangulateRequest, RigFileError> {
-    let field = |name: &str| {
-        take.get(name)
-            .ok_or_else(|| input_error(path, format!("no `{name}`")))
-    };
-    let joints: Vec<String> = serde_json::from_value(field("joints")?.clone())
-        .map_err(|e| input_error(path, format!("joints: {e}")))?;
-    let names: Vec<String> = serde_json::from_value(field("cameras")?.clone())
-        .map_err(|e| input_error(path, format!("cameras: {e}")))?;
+    let field = |name: &str| take_field(path, take, name);
+    let (joints, names) = joints_and_cameras(path, take)?;
     type PerView<T> = Vec<Vec<Option<Vec<Option<T>>>>>;
     let keypoints: PerView<[f64; 2]> = serde_json::from_value(field("keypoints2d")?.clone())
         .map_err(|e| input_error(path, format!("keypoints2d: {e}")))?;
@@ -244,6 +260,71 @@ fn request_from_take(
         rig: None,
         joints,
         frames,
+        options: TriangulateOptions::default(),
+    })
+}
+
+/// Per frame, camera and 2D person of a multi-person run result: a value per joint.
+type PersonsPerView<T> = Vec<Vec<Vec<Vec<Option<T>>>>>;
+
+/// The 3D persons of one frame of a multi-person run result: per person, which 2D
+/// person of each camera it was made from.
+#[derive(serde::Deserialize)]
+struct PersonsFrame {
+    persons: Vec<PersonViews>,
+}
+
+#[derive(serde::Deserialize)]
+struct PersonViews {
+    views_2d: std::collections::BTreeMap<String, usize>,
+}
+
+/// The `/v1/triangulate` request of a multi-person `upose3d run` result: one frame
+/// per 3D person and frame, each view the 2D person that person was made from.
+fn request_from_persons_take(
+    path: &Path,
+    take: &Value,
+    specs: &[CameraSpec],
+) -> Result<TriangulateRequest, RigFileError> {
+    let field = |name: &str| take_field(path, take, name);
+    let parse = |name: &str| {
+        serde_json::from_value::<PersonsPerView<[f64; 2]>>(field(name)?.clone())
+            .map_err(|e| input_error(path, format!("{name}: {e}")))
+    };
+    let (joints, names) = joints_and_cameras(path, take)?;
+    let keypoints = parse("persons2d")?;
+    let sigma = parse("persons_sigma2d").map_err(|e| {
+        input_error(path, format!("{e} (multi-person results of upose3d run before rig refinement from them lack it: run again)"))
+    })?;
+    let frames: Vec<PersonsFrame> = serde_json::from_value(field("frames")?.clone())
+        .map_err(|e| input_error(path, format!("frames: {e}")))?;
+    let view_of = |spec: &CameraSpec| names.iter().position(|n| *n == spec.name);
+    let mut inputs = Vec::new();
+    for (f, frame) in frames.iter().enumerate() {
+        for person in &frame.persons {
+            let views = specs
+                .iter()
+                .map(|spec| {
+                    let chosen = view_of(spec).zip(person.views_2d.get(&spec.name));
+                    let pick = |per_view: &PersonsPerView<[f64; 2]>| {
+                        chosen.and_then(|(view, &p)| per_view.get(f)?.get(view)?.get(p).cloned())
+                    };
+                    view_input(
+                        spec,
+                        Some(&pick(&keypoints)),
+                        Some(&pick(&sigma)),
+                        joints.len(),
+                    )
+                })
+                .collect();
+            inputs.push(FrameInput { views });
+        }
+    }
+    Ok(TriangulateRequest {
+        cameras: None,
+        rig: None,
+        joints,
+        frames: inputs,
         options: TriangulateOptions::default(),
     })
 }
@@ -293,4 +374,107 @@ pub fn write_calibration(out: &Path, specs: &[CameraSpec]) -> Result<(), RigFile
     };
     let text = calib::export(format, specs)?;
     std::fs::write(out, text).map_err(|e| input_error(out, e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(name: &str, x: f64) -> CameraSpec {
+        serde_json::from_value(serde_json::json!({
+            "name": name, "width": 1920, "height": 1080,
+            "K": [[1000.0, 0.0, 960.0], [0.0, 1000.0, 540.0], [0.0, 0.0, 1.0]],
+            "rvec": [0.0, 0.0, 0.0], "t": [x, 0.0, 4000.0], "units": "mm"
+        }))
+        .expect("camera")
+    }
+
+    /// Joint `j` of 2D person `p` in camera `v` of frame `f`, with a sigma that
+    /// names the same four numbers.
+    fn pixel(f: usize, v: usize, p: usize, j: usize) -> [f64; 2] {
+        [
+            100.0 * v as f64 + 10.0 * p as f64 + j as f64,
+            500.0 + f as f64,
+        ]
+    }
+
+    #[test]
+    fn a_multi_person_run_result_gives_one_clip_frame_per_3d_person_from_its_own_2d_persons() {
+        let specs = vec![
+            spec("cam01", 0.0),
+            spec("cam02", 500.0),
+            spec("cam03", -500.0),
+        ];
+        let joints = ["a", "b", "c"];
+        // The result lists its cameras in another order than the calibration.
+        let names = ["cam02", "cam01", "cam03"];
+        let persons =
+            |f: usize, v: usize, count: usize, of: fn(usize, usize, usize, usize) -> [f64; 2]| {
+                (0..count)
+                    .map(|p| {
+                        (0..joints.len())
+                            .map(|j| Some(of(f, v, p, j)))
+                            .collect::<Vec<_>>()
+                    })
+                    .collect::<Vec<_>>()
+            };
+        let sigma_of = |_: usize, _: usize, p: usize, _: usize| [1.0 + p as f64, 2.0];
+        let persons2d: Vec<Vec<_>> = (0..2)
+            .map(|f| (0..3).map(|v| persons(f, v, 2, pixel)).collect())
+            .collect();
+        let sigma2d: Vec<Vec<_>> = (0..2)
+            .map(|f| (0..3).map(|v| persons(f, v, 2, sigma_of)).collect())
+            .collect();
+        let take = serde_json::json!({
+            "joints": joints, "units": "mm", "method": "mle", "cameras": names, "frame_rate": 60.0,
+            "frames": [
+                {"persons": [
+                    {"id": 0, "views_2d": {"cam02": 1, "cam01": 0, "cam03": 1}},
+                    {"id": 1, "views_2d": {"cam01": 1, "cam02": 0}}
+                ], "unmatched": []},
+                {"persons": [{"id": 0, "views_2d": {"cam03": 0, "cam01": 1}}], "unmatched": []}
+            ],
+            "persons2d": persons2d, "persons_sigma2d": sigma2d
+        });
+        let dir = std::env::temp_dir().join(format!("upose3d-rigfile-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let path = dir.join("take.json");
+        std::fs::write(&path, serde_json::to_vec(&take).expect("json")).expect("write");
+        let clip = clip_from_json(&path, &specs).expect("a multi-person result reads");
+        assert_eq!(clip.frames.len(), 3, "three 3D persons over the two frames");
+        // Clip views follow the calibration (cam01, cam02, cam03); the result's
+        // view index of cam01 is 1, of cam02 0, of cam03 2.
+        let expect = |f: usize, view: usize, p: usize| -> Vec<Option<[f64; 2]>> {
+            (0..joints.len())
+                .map(|j| Some(pixel(f, view, p, j)))
+                .collect()
+        };
+        assert_eq!(clip.frames[0][0].keypoints, expect(0, 1, 0));
+        assert_eq!(clip.frames[0][1].keypoints, expect(0, 0, 1));
+        assert_eq!(clip.frames[0][2].keypoints, expect(0, 2, 1));
+        assert_eq!(
+            clip.frames[0][1].sigma[0],
+            [2.0, 2.0],
+            "the sigma of 2D person 1"
+        );
+        assert_eq!(
+            clip.frames[1][2].keypoints,
+            vec![None; 3],
+            "person 1 was not made from cam03"
+        );
+        assert_eq!(clip.frames[2][0].keypoints, expect(1, 1, 1));
+        assert_eq!(clip.frames[2][1].keypoints, vec![None; 3]);
+        // Without the sigma the result is refused with the reason.
+        let mut old = take.clone();
+        old.as_object_mut()
+            .expect("object")
+            .remove("persons_sigma2d");
+        std::fs::write(&path, serde_json::to_vec(&old).expect("json")).expect("write");
+        let error = match clip_from_json(&path, &specs) {
+            Ok(_) => panic!("a result without persons_sigma2d was read"),
+            Err(e) => e.to_string(),
+        };
+        assert!(error.contains("persons_sigma2d"), "{error}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }

@@ -261,15 +261,99 @@ fn intersect_rays(rays: &[(Vector3<f64>, Vector3<f64>)]) -> Option<Vector3<f64>>
     in_front.then_some(point)
 }
 
+/// Longest length (metres) a human bone can have in any 3D person, by canonical
+/// joint names: generous (a tall adult's thigh is about 0.5 m, a detector's hip
+/// sits a few cm off the joint), so only what no body does is refused. Two views
+/// agree with almost any pair of 2D persons along their epipolar lines; a pair of
+/// two different people (a bystander seen by one camera and someone else in
+/// another) triangulates to a body metres wide, which this catches.
+const BONE_LIMITS_M: [(&str, &str, f64); 10] = [
+    ("left_shoulder", "left_elbow", 0.5),
+    ("right_shoulder", "right_elbow", 0.5),
+    ("left_elbow", "left_wrist", 0.45),
+    ("right_elbow", "right_wrist", 0.45),
+    ("left_hip", "left_knee", 0.65),
+    ("right_hip", "right_knee", 0.65),
+    ("left_knee", "left_ankle", 0.65),
+    ("right_knee", "right_ankle", 0.65),
+    ("left_shoulder", "right_shoulder", 0.6),
+    ("left_hip", "right_hip", 0.5),
+];
+
+/// Fewest measurable bones a body is judged on.
+const MIN_BONES_JUDGED: usize = 2;
+
+/// Metres per rig unit, for the units a rig may state (`None`: unknown units).
+pub fn metres_per_unit(units: &str) -> Option<f64> {
+    match units.trim().to_ascii_lowercase().as_str() {
+        "m" | "metre" | "metres" | "meter" | "meters" => Some(1.0),
+        "cm" => Some(0.01),
+        "mm" => Some(0.001),
+        _ => None,
+    }
+}
+
+/// The bones a 3D person is checked on, as joint indices with their longest
+/// plausible length in rig units.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BodyLimits {
+    bones: Vec<(usize, usize, f64)>,
+}
+
+impl BodyLimits {
+    /// The limits of [`BONE_LIMITS_M`] for the bones both of whose joints are in
+    /// `joints`; `None` when the rig's units are unknown or no such bone exists.
+    pub fn for_joints(joints: &[String], units: &str) -> Option<Self> {
+        let scale = metres_per_unit(units)?;
+        let index = |name: &str| joints.iter().position(|j| j == name);
+        let bones: Vec<(usize, usize, f64)> = BONE_LIMITS_M
+            .iter()
+            .filter_map(|(a, b, metres)| Some((index(a)?, index(b)?, metres / scale)))
+            .collect();
+        (!bones.is_empty()).then_some(BodyLimits { bones })
+    }
+
+    /// Whether `joints` (rig units) can be one body: not when more than half of
+    /// the bones both of whose joints are given (at least [`MIN_BONES_JUDGED`])
+    /// are longer than their limits. Two people's joints put together make every
+    /// bone too long; one wrong joint of a real person makes one or two.
+    pub fn admits(&self, joints: &[Option<Vector3<f64>>]) -> bool {
+        let (judged, too_long) = self
+            .bones
+            .iter()
+            .filter_map(|&(a, b, longest)| {
+                let pa = joints.get(a).copied().flatten()?;
+                let pb = joints.get(b).copied().flatten()?;
+                Some((pa - pb).norm() > longest)
+            })
+            .fold((0, 0), |(n, long), exceeds| {
+                (n + 1, long + usize::from(exceeds))
+            });
+        judged < MIN_BONES_JUDGED || 2 * too_long <= judged
+    }
+}
+
 /// The associator of one rig: cameras and settings.
 pub struct Associator<'a> {
     cameras: &'a [Camera],
     params: AssociationParams,
+    body: Option<BodyLimits>,
 }
 
 impl<'a> Associator<'a> {
     pub fn new(cameras: &'a [Camera], params: AssociationParams) -> Self {
-        Associator { cameras, params }
+        Associator {
+            cameras,
+            params,
+            body: None,
+        }
+    }
+
+    /// Refuses every hypothesis whose consistent joints make a bone longer than
+    /// `body` allows (`None`: no such test, e.g. a rig of unknown units).
+    pub fn with_body_limits(mut self, body: Option<BodyLimits>) -> Self {
+        self.body = body;
+        self
     }
 
     /// Groups the 2D persons of one frame (`views[camera][person][joint]`, raw
@@ -494,11 +578,16 @@ impl<'a> Associator<'a> {
             total += cost;
         }
         let count = members.iter().flatten().count();
-        Some(Group {
+        let group = Group {
             cost: total / count as f64,
             members,
             joints,
-        })
+        };
+        let plausible = self
+            .body
+            .as_ref()
+            .is_none_or(|body| body.admits(&self.consistent_joints(prepared, &group)));
+        plausible.then_some(group)
     }
 
     /// Adds, one view at a time, the unused person that fits the hypothesis best.
@@ -849,6 +938,81 @@ mod tests {
                 bodies[0]
             })
             .collect()
+    }
+
+    /// The joint names of [`body`]'s template: COCO-17 without the eyes, the ears
+    /// and the right ankle.
+    fn body_joint_names() -> Vec<String> {
+        let left_out = [
+            "left_eye",
+            "right_eye",
+            "left_ear",
+            "right_ear",
+            "right_ankle",
+        ];
+        crate::skeleton::coco17_names()
+            .into_iter()
+            .filter(|n| !left_out.contains(&n.as_str()))
+            .collect()
+    }
+
+    fn scaled(points: &[Vector3<f64>], factor: f64) -> Vec<Vector3<f64>> {
+        points.iter().map(|p| p * factor).collect()
+    }
+
+    #[test]
+    fn units_convert_to_metres_and_unknown_units_give_no_limits() {
+        assert_eq!(metres_per_unit("mm"), Some(0.001));
+        assert_eq!(metres_per_unit(" M "), Some(1.0));
+        assert_eq!(metres_per_unit("cm"), Some(0.01));
+        assert_eq!(metres_per_unit("unknown"), None);
+        assert!(BodyLimits::for_joints(&body_joint_names(), "unknown").is_none());
+        assert!(BodyLimits::for_joints(&["nose".to_string()], "mm").is_none());
+    }
+
+    #[test]
+    fn a_human_body_is_admitted_in_any_unit_and_a_giant_is_not() {
+        let names = body_joint_names();
+        let person: Vec<Option<Vector3<f64>>> = body(0.0, 0.0, 0.2).into_iter().map(Some).collect();
+        let in_metres: Vec<Option<Vector3<f64>>> =
+            person.iter().map(|p| p.map(|p| p / 1000.0)).collect();
+        let mm = BodyLimits::for_joints(&names, "mm").expect("limits");
+        let m = BodyLimits::for_joints(&names, "m").expect("limits");
+        assert!(mm.admits(&person) && m.admits(&in_metres));
+        assert!(!m.admits(&person), "a body in mm read as metres is a giant");
+        let giant: Vec<Option<Vector3<f64>>> = person.iter().map(|p| p.map(|p| p * 3.0)).collect();
+        assert!(!mm.admits(&giant));
+        // one bone cannot judge a body ...
+        let mut partial = giant.clone();
+        for joint in partial.iter_mut().skip(3) {
+            *joint = None;
+        }
+        assert!(mm.admits(&partial), "shoulder–elbow alone");
+        // ... and one wrong joint of a real person (a far-off wrist) is not two people
+        let mut one_wrong = person.clone();
+        one_wrong[5] = one_wrong[5].map(|p| p + Vector3::new(0.0, 900.0, 0.0));
+        assert!(mm.admits(&one_wrong));
+    }
+
+    #[test]
+    fn a_group_no_body_could_make_is_refused_with_the_rig_units_and_kept_without() {
+        let cameras = ring(4);
+        let giant = scaled(&body(0.0, 0.0, 0.0), 2.5);
+        let (views, _) = scene(&cameras, std::slice::from_ref(&giant));
+        let plain = Associator::new(&cameras, AssociationParams::default()).associate(&views);
+        assert_eq!(plain.groups.len(), 1, "geometry alone takes the giant");
+        let limits = BodyLimits::for_joints(&body_joint_names(), "mm");
+        let checked = Associator::new(&cameras, AssociationParams::default())
+            .with_body_limits(limits.clone())
+            .associate(&views);
+        assert!(checked.groups.is_empty(), "{:?}", checked.groups);
+        // a real person in the same scene is still found
+        let (views, _) = scene(&cameras, &[body(0.0, 0.0, 0.0)]);
+        let person = Associator::new(&cameras, AssociationParams::default())
+            .with_body_limits(limits)
+            .associate(&views);
+        assert_eq!(person.groups.len(), 1);
+        assert_eq!(person.groups[0].view_count(), 4);
     }
 
     #[test]

@@ -22,7 +22,7 @@ use std::path::{Path, PathBuf};
 
 pub use report::{EvalReport, SetReport};
 pub use run::{predict, EvalMethod, Predictions};
-pub use set::BenchSet;
+pub use set::{BenchSample, BenchSet};
 
 use crate::pipeline::Pipeline;
 use crate::schema::NumberOrAuto;

@@ -19,7 +19,8 @@ use super::error::PipelineError;
 use super::solve::{mm_per_unit, RigCheck};
 use super::{Pipeline, StageTimes};
 use crate::associate::{
-    AssociationParams, Associator, Tracker, TrackerParams, Unmatched, DEFAULT_MIN_COMMON_JOINTS,
+    AssociationParams, Associator, BodyLimits, Tracker, TrackerParams, Unmatched,
+    DEFAULT_MIN_COMMON_JOINTS,
 };
 use crate::camera::{Camera, CameraSpec};
 use crate::estimator::{Keypoint2d, MirrorCheck};
@@ -354,7 +355,8 @@ impl PersonsClip {
             min_common_joints: DEFAULT_MIN_COMMON_JOINTS.min(self.joints.len()),
             ..AssociationParams::default()
         };
-        let associator = Associator::new(&self.cameras, params);
+        let associator = Associator::new(&self.cameras, params)
+            .with_body_limits(BodyLimits::for_joints(&self.joints, &self.units));
         let associations: Vec<_> = self
             .frames
             .par_iter()

@@ -22,7 +22,7 @@ use crate::triangulate::{triangulate_dlt, DltParams, Observation};
 mod health;
 mod refine;
 
-pub use health::{camera_health, CameraHealth, Pattern, PoseError, Verdict};
+pub use health::{camera_health, CameraHealth, Pattern, PoseError, Verdict, OFF_RATIO};
 pub use refine::{refine_rig, CameraChange, FreeCameras, RefineOptions, Refinement};
 
 /// Fewest frames with a keypoint seen by two cameras that health or refinement reads.

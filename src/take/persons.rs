@@ -33,6 +33,9 @@ pub struct PersonsTakeOutput {
     pub tracks: Vec<TrackOutput>,
     /// Per frame and camera, every 2D person's keypoints; `views_2d` indexes them.
     pub persons2d: Persons2dByFrame,
+    /// Their sigma (px), in the same layout: what `upose3d refine-rig` weighs
+    /// them by when it refines the rig from this take.
+    pub persons_sigma2d: Persons2dByFrame,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sync: Option<SyncReport>,
     pub warnings: Vec<String>,
@@ -86,6 +89,9 @@ pub async fn solve_persons_and_write(
         tracks: solved.tracks,
         persons2d: map_persons(&frames_2d, |p| {
             p.iter().map(|k| Some([k.xy.x, k.xy.y])).collect()
+        }),
+        persons_sigma2d: map_persons(&frames_2d, |p| {
+            p.iter().map(|k| Some([k.sigma.x, k.sigma.y])).collect()
         }),
         sync,
         warnings: solved.warnings,

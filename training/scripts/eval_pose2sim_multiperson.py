@@ -312,10 +312,16 @@ def main() -> int:
     ap.add_argument("--sessions", default="1,25",
                     help="frames per session append, one session each (then a flush); empty: no session pass")
     ap.add_argument("--out", type=Path, default=paths.REPO_ROOT / "docs" / "benchmarks" / "pose2sim_multiperson.json")
+    ap.add_argument("--calibration", type=Path, default=None,
+                    help="calibration for every pass (default the take's Calib.qca.txt; a .toml is read as Pose2Sim's, "
+                         "e.g. the one `upose3d refine-rig --input <run>/take.json` wrote from this take)")
     ap.add_argument("--run-args", default="",
                     help="further `upose3d run` arguments for both takes, e.g. \"--acceleration-sd auto --bone-lengths fit\"")
     args = ap.parse_args()
-    videos, calib = args.data / "videos", args.data / "calibration" / "Calib.qca.txt"
+    videos = args.data / "videos"
+    calib = args.calibration or args.data / "calibration" / "Calib.qca.txt"
+    calib_format, calib_type = ("pose2sim", "application/toml") if calib.suffix == ".toml" else ("qualisys", "text/xml")
+    calib_shown = "<take>/calibration/Calib.qca.txt" if args.calibration is None else calib.name
     report: dict = {"data": "Pose2Sim multi-person demo, 4 cameras, 100 frames, 60 fps (BSD-3-Clause)",
                     "method": "mle", "definitions": __doc__.split("\n\n")[2].replace("\n", " ")}
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -326,7 +332,7 @@ def main() -> int:
         T, joints = len(run["frames"]), run["joints"]
         proc, base, _, _ = start_server(args.binary, args.models, tmp / "data", rayon_threads=2)
         try:
-            http = s00v.ready_with_rig(base, calib, "demo", "qualisys", "text/xml", timeout=900)
+            http = s00v.ready_with_rig(base, calib, "demo", calib_format, calib_type, timeout=900)
             status, rig, _, _ = http.call("GET", "/v1/rigs/demo", ctype=None)
             cameras = rig["cameras"]
             # Participants: the synchronized run's long tracks.
@@ -338,7 +344,7 @@ def main() -> int:
                 return person["id"] if person["id"] in participants else None
 
             report["upose3d_run_sync_auto"] = {
-                "command": "upose3d run --input <take>/videos --calibration <take>/calibration/Calib.qca.txt "
+                "command": f"upose3d run --input <take>/videos --calibration {calib_shown} "
                            "--method mle --max-persons 4 --sync auto" + "".join(f" {a}" for a in run_args),
                 "wall_seconds": wall, "timing_s": run["timing_s"], "log": log.splitlines(),
                 "sync": run.get("sync"),
