@@ -87,6 +87,23 @@ fn array_of(value: &Value) -> ArrayD<f32> {
     ArrayD::from_shape_vec(IxDyn(&shape), data).expect("rectangular")
 }
 
+/// The normwise tolerance of the shipped model against its float32 PyTorch outputs: the
+/// float32 model tolerance, or for an int8 model the one its golden states (the toolkit
+/// measures the quantization's deviation at export and allows 3× that), which may not
+/// exceed [`tolerance::QUANTIZED_MODEL_MAX_RTOL`].
+fn model_rtol(golden: &Value) -> f64 {
+    match golden["quantization"]["rtol"].as_f64() {
+        Some(rtol) => {
+            assert!(
+                rtol > 0.0 && rtol <= tolerance::QUANTIZED_MODEL_MAX_RTOL,
+                "int8 golden tolerance {rtol}"
+            );
+            rtol
+        }
+        None => tolerance::F32_MODEL_RTOL,
+    }
+}
+
 #[test]
 fn the_shipped_onnx_model_matches_pytorch_through_the_session_pool() {
     let model = shipped_compiler();
@@ -118,13 +135,13 @@ fn the_shipped_onnx_model_matches_pytorch_through_the_session_pool() {
             assert_eq!(got.shape(), want.shape(), "{} {name}", case["name"]);
             let got: Vec<f64> = got.iter().map(|v| f64::from(*v)).collect();
             let mut want: Vec<f64> = want.iter().map(|v| f64::from(*v)).collect();
-            let allowed = tolerance::f32_model_atol(tolerance::max_abs(&want));
+            let rtol = model_rtol(&golden);
+            let allowed = rtol * tolerance::max_abs(&want);
             let worst = tolerance::worst_difference(&got, &want);
             assert!(
                 worst <= allowed,
-                "{} {name}: max difference {worst} > {allowed} (normwise {})",
+                "{} {name}: max difference {worst} > {allowed} (normwise {rtol})",
                 case["name"],
-                tolerance::F32_MODEL_RTOL
             );
             eprintln!(
                 "{} {name}: max difference {worst:.3e} ({:.3} of the tolerance)",

@@ -26,6 +26,10 @@ pub const F64_REORDER_ATOL: f64 = 1e-12;
 /// outputs are differences of much larger activations. Measured 1.6e-6 between
 /// an AVX-512 and an AVX2 machine.
 pub const F32_MODEL_RTOL: f64 = 1e-5;
+/// The most an int8 model's golden may allow, normwise, against its float32 PyTorch
+/// outputs: the toolkit refuses exports that deviate by over 0.05 and states 3× the
+/// measured deviation (`training/upose3d_train/export.py`, `QUANTIZED_MAX_RTOL`).
+pub const QUANTIZED_MODEL_MAX_RTOL: f64 = 0.15;
 /// A golden value moved by this many tolerances must fail its comparison.
 pub const POWER_FACTOR: f64 = 10.0;
 

@@ -103,8 +103,15 @@ def check_io_golden(onnx_path, golden_path, golden=None):
         feed = {"points": np.asarray(case["points"], np.float32), "mask": np.asarray(case["mask"], np.float32)}
         mu, sigma = session.run(None, feed)
         # ONNX Runtime here vs the PyTorch float32 outputs written into the golden (on the
-        # machine that wrote it): float32 model tolerance, normwise per tensor (the golden's
-        # own "tolerance", 1e-4 absolute, is what the Rust tests allow).
+        # machine that wrote it): float32 model tolerance, normwise per tensor; an int8
+        # model: the normwise tolerance its golden states (3x what export measured).
+        if "quantization" in golden:
+            rtol = golden["quantization"]["rtol"]
+            assert 0 < rtol <= E.QUANTIZED_TOLERANCE_MARGIN * E.QUANTIZED_MAX_RTOL
+            for key, out in (("mu", mu), ("sigma", sigma)):
+                deviation = E.normwise_deviation(out, case[key])
+                assert deviation <= rtol, f"{case['name']} {key}: normwise deviation {deviation:.3g} > {rtol:.3g}"
+            continue
         assert_f32_model_close(mu, case["mu"], f"{case['name']} mu")
         assert_f32_model_close(sigma, case["sigma"], f"{case['name']} sigma")
 
@@ -159,3 +166,46 @@ def test_flow_golden_check_catches_a_value_off_by_ten_tolerances(exported, tmp_p
     (tmp_path / "bad.json").write_text(json.dumps(golden))
     with pytest.raises(AssertionError):
         check_flow_files(out / f"{NAME}.flow.json", tmp_path / "bad.json")
+
+
+@pytest.fixture(scope="module")
+def exported_int8(exported, tmp_path_factory):
+    model, _ = exported
+    out = tmp_path_factory.mktemp("export_int8")
+    result = E.export_all(model, out, NAME, "test", "nothing: random weights", int8=True)
+    return model, out, result
+
+
+def test_int8_export_quantizes_all_but_the_float_layers(exported_int8):
+    model, out, result = exported_int8
+    proto = onnx.load(str(out / f"{NAME}.onnx"))
+    quantized = [n.name for n in proto.graph.node if n.op_type in E.QUANTIZED_OPS]
+    linears = [m for m in model.modules() if isinstance(m, C.FlatLinear)]
+    assert len(quantized) == len(linears) - len(E.FLOAT_LAYERS) == result["quantization"]["quantized_layers"]
+    assert not [n for n in quantized if any(f in n for f in E.FLOAT_LAYERS)]
+    assert proto.ir_version == E.IR_VERSION
+    meta = {p.key: p.value for p in proto.metadata_props}
+    assert json.loads(meta["quantization"])["scheme"] == "dynamic int8" and meta["kind"] == "compiler"
+
+
+def test_int8_golden_states_a_tolerance_its_model_keeps(exported_int8):
+    _, out, result = exported_int8
+    golden = json.loads((out / f"{NAME}.golden.json").read_text())
+    q = golden["quantization"]
+    assert q == result["quantization"]
+    assert 0 < q["measured_rtol"] <= E.QUANTIZED_MAX_RTOL and q["rtol"] == pytest.approx(E.QUANTIZED_TOLERANCE_MARGIN * q["measured_rtol"])
+    check_io_golden(out / f"{NAME}.onnx", None, golden)
+    # the float32 tolerance would not hold: the int8 model really is another model
+    with pytest.raises(AssertionError):
+        check_io_golden(out / f"{NAME}.onnx", None, {k: v for k, v in golden.items() if k != "quantization"})
+
+
+def test_int8_golden_check_catches_a_value_off_by_ten_tolerances(exported_int8):
+    _, out, _ = exported_int8
+    golden = json.loads((out / f"{NAME}.golden.json").read_text())
+    case = golden["cases"][0]
+    mu = np.asarray(case["mu"])
+    mu.flat[0] += 10.0 * golden["quantization"]["rtol"] * np.max(np.abs(mu))
+    case["mu"] = mu.tolist()
+    with pytest.raises(AssertionError, match="mu"):
+        check_io_golden(out / f"{NAME}.onnx", None, golden)

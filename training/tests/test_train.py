@@ -156,7 +156,7 @@ def test_a_shallower_fine_tune_keeps_the_first_blocks_and_every_other_weight(tmp
     shallow = dataclasses.replace(tiny, init_from=str(tmp_path / "deep.pt"))
     model = C.PoseCompiler(shallow.model)
     loaded = TR.initial_weights(shallow, model)
-    assert loaded["step"] == 7 and loaded["blocks_from"] == {"point_blocks": 2, "st_blocks": 2}
+    assert loaded["step"] == 7 and loaded["blocks_from"] == {"point_blocks": 2, "st_blocks": 2, "point_attention": True}
     source = deep_compiler.state_dict()
     for name, tensor in model.state_dict().items():
         assert torch.equal(tensor, source[name]), name
@@ -164,3 +164,38 @@ def test_a_shallower_fine_tune_keeps_the_first_blocks_and_every_other_weight(tmp
     deeper = dataclasses.replace(shallow, model=dataclasses.replace(tiny.model, point_blocks=3))
     with pytest.raises(ValueError, match="more than"):
         TR.initial_weights(deeper, C.PoseCompiler(deeper.model))
+
+
+def test_a_fine_tune_may_drop_the_point_attention_but_not_add_it(tmp_path):
+    """init_from a model with point attention into one without: every weight but the point
+    blocks' attention (and its norm) is the checkpoint's; the other way round is refused."""
+    tiny = TR.PRESETS["tiny"]
+    with_attention = C.PoseCompiler(tiny.model)
+    TR.save_checkpoint(tmp_path / "attn.pt", with_attention, torch.optim.AdamW(with_attention.parameters()), 5, tiny, None)
+    pointwise_model = dataclasses.replace(tiny.model, point_attention=False)
+    pointwise = dataclasses.replace(tiny, model=pointwise_model, init_from=str(tmp_path / "attn.pt"))
+    model = C.PoseCompiler(pointwise_model)
+    loaded = TR.initial_weights(pointwise, model)
+    assert loaded["blocks_from"]["point_attention"] is True
+    source = with_attention.state_dict()
+    for name, tensor in model.state_dict().items():
+        assert torch.equal(tensor, source[name]), name
+    dropped = sorted(set(source) - set(model.state_dict()))
+    assert dropped and all(".attn." in n or ".norm1." in n for n in dropped) and all("point_encoder" in n for n in dropped)
+    TR.save_checkpoint(tmp_path / "pointwise.pt", model, torch.optim.AdamW(model.parameters()), 5, pointwise, None)
+    back = dataclasses.replace(tiny, init_from=str(tmp_path / "pointwise.pt"))
+    with pytest.raises(ValueError, match="point attention"):
+        TR.initial_weights(back, C.PoseCompiler(back.model))
+
+
+def test_a_point_block_without_attention_is_its_feed_forward_alone():
+    torch.manual_seed(0)
+    block = C.PointBlock(8, 2, 2.0, 0.0, attention=False)
+    x = torch.randn(3, 4, 8)
+    bias = torch.zeros(3, 1, 1, 4)
+    torch.testing.assert_close(block(x, bias), x + block.ffn(block.norm2(x)))
+    assert not hasattr(block, "attn")
+    # the points of a cloud no longer see each other: changing one leaves the others alone
+    y = x.clone()
+    y[:, 0] += 1.0
+    torch.testing.assert_close(block(y, bias)[:, 1:], block(x, bias)[:, 1:])

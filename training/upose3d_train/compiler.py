@@ -70,6 +70,11 @@ class CompilerConfig:
     hidden: int = 64  # H: width of every token
     heads: int = 4
     point_blocks: int = 4  # N: self-attention blocks of the point-cloud encoder
+    # False: the point blocks keep only their point-wise feed-forward (a PointNet before
+    # the max-pool; the clouds still meet in it and in the criss-cross blocks). Attention
+    # over a cloud's V points costs as much as the rest of the model at 4 views and grows
+    # as V^3 over a rig.
+    point_attention: bool = True
     st_blocks: int = 4  # M: criss-cross blocks of the spatiotemporal encoder
     ffn_ratio: float = 2.0
     head_hidden: int = 1024  # RLE head MLP width
@@ -207,17 +212,21 @@ class MaskedSelfAttention(nn.Module):
 
 
 class PointBlock(nn.Module):
-    """Pre-norm transformer block over the points of each cloud."""
+    """Pre-norm transformer block over the points of each cloud (without ``attention``:
+    its point-wise feed-forward alone)."""
 
-    def __init__(self, dim: int, heads: int, ffn_ratio: float, dropout: float) -> None:
+    def __init__(self, dim: int, heads: int, ffn_ratio: float, dropout: float, attention: bool = True) -> None:
         super().__init__()
-        self.norm1 = nn.LayerNorm(dim)
-        self.attn = MaskedSelfAttention(dim, heads, dropout)
+        if attention:
+            self.norm1 = nn.LayerNorm(dim)
+            self.attn = MaskedSelfAttention(dim, heads, dropout)
+        self.attention = attention
         self.norm2 = nn.LayerNorm(dim)
         self.ffn = FeedForward(dim, ffn_ratio, dropout)
 
     def forward(self, x: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-        x = x + self.attn(self.norm1(x), bias)
+        if self.attention:
+            x = x + self.attn(self.norm1(x), bias)
         return x + self.ffn(self.norm2(x))
 
 
@@ -255,7 +264,9 @@ class PointCloudEncoder(nn.Module):
         self.derived = DerivedFeatures(cfg.point_features) if cfg.derived_features else None
         extra = DerivedFeatures.COUNT if cfg.derived_features else 0
         self.embed = FlatLinear(cfg.num_features + extra, cfg.hidden)
-        self.blocks = nn.ModuleList(PointBlock(cfg.hidden, cfg.heads, cfg.ffn_ratio, cfg.dropout) for _ in range(cfg.point_blocks))
+        self.blocks = nn.ModuleList(
+            PointBlock(cfg.hidden, cfg.heads, cfg.ffn_ratio, cfg.dropout, cfg.point_attention) for _ in range(cfg.point_blocks)
+        )
         self.norm = nn.LayerNorm(cfg.hidden)
         self.missing = nn.Parameter(torch.zeros(cfg.hidden))
 

@@ -6,7 +6,10 @@ Owns: the ONNX export of the compiler (DESIGN.md "Model files": inputs ``points`
 Runtime 1.31 rejects newer IR versions), its ``metadata_props``, the flow file
 ``<name>.flow.json`` (docs/flow.md) with ``<name>.flow.golden.json`` (log G at a set of
 residuals), the golden I/O file ``<name>.golden.json`` (inputs with PyTorch outputs),
-and a one-thread ONNX Runtime timing of a 4-view window.
+and a one-thread ONNX Runtime timing of a 4-view window. With ``--int8`` the served
+``<name>.onnx`` is the dynamically quantized graph (``quantize_int8``: int8 weights per
+output channel, activations quantized per tensor at run time) and the golden states the
+normwise tolerance its outputs keep against the float32 PyTorch model.
 
     cd training && ../.venv/bin/python -m upose3d_train.export \\
         --checkpoint runs/compiler-shipped/best.pt --out-dir ../models
@@ -51,6 +54,15 @@ NORMALIZATION = "reference-view box at the window centre (docs/pointcloud.md)"
 FLOW_GRID = np.linspace(-4.0, 4.0, 9)
 FLOW_FAR_POINTS = [[0.0, 0.0], [10.0, -10.0], [-25.0, 3.0], [0.3, 40.0]]
 FLOW_RANDOM_POINTS = 16
+#: Layers that stay float32 in an int8 export (node-name fragments): the input embedding,
+#: whose inputs are coordinates to a fraction of a pixel, and the RLE outputs mu / sigma.
+FLOAT_LAYERS = ("/point_encoder/embed/", "/head/mu/", "/head/sigma/")
+#: Node types of a quantized matrix product (what ``quantize_dynamic`` and ONNX Runtime make).
+QUANTIZED_OPS = ("MatMulInteger", "DynamicQuantizeMatMul")
+#: An int8 golden allows this many times the normwise deviation measured at export ...
+QUANTIZED_TOLERANCE_MARGIN = 3.0
+#: ... and an export whose measured deviation is above this is refused (quantization broke it).
+QUANTIZED_MAX_RTOL = 0.05
 #: View counts of the golden I/O cases.
 GOLDEN_VIEW_COUNTS = (2, 3, 4)
 GOLDEN_SEED = 4242
@@ -80,13 +92,18 @@ def export_onnx(model: PoseCompiler, path: Path, metadata: dict[str, str]) -> on
     proto = onnx.load(str(path))
     proto.ir_version = IR_VERSION
     fix_output_shapes(proto, cfg.window, cfg.num_joints)
+    set_metadata(proto, metadata)
+    onnx.checker.check_model(proto)
+    onnx.save(proto, str(path))
+    return proto
+
+
+def set_metadata(proto: onnx.ModelProto, metadata: dict[str, str]) -> None:
+    """Replace the graph's ``metadata_props`` by ``metadata``."""
     del proto.metadata_props[:]
     for key, value in metadata.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
-    onnx.checker.check_model(proto)
-    onnx.save(proto, str(path))
-    return proto
 
 
 def fix_output_shapes(proto: onnx.ModelProto, window: int, joints: int) -> None:
@@ -123,6 +140,59 @@ def describe_training(state: dict) -> str:
         "synthetic multi-view windows (upose3d_train.synth: random rigs, 2D corruption) from the train split "
         f"of the mocap sets {sources}; {step} steps"
     )
+
+
+def quantize_int8(path: Path) -> dict:
+    """Replace the float32 graph at ``path`` by its dynamic int8 quantization.
+
+    Every ``Gemm`` / ``MatMul`` with a weight operand gets int8 weights (symmetric, one
+    scale per output channel) and uint8 activations quantized per tensor at run time,
+    except ``FLOAT_LAYERS``. Metadata and the IR version are kept; ``quantization`` is
+    added to the metadata. Returns what was quantized.
+    """
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    proto = onnx.load(str(path))
+    keep = [n.name for n in proto.graph.node if any(f in n.name for f in FLOAT_LAYERS)]
+    # quantize_dynamic rewrites a Gemm as "<name>_MatMul" + Add before choosing nodes.
+    keep += [f"{name}_MatMul" for name in keep]
+    quantized_path = path.with_name(path.stem + ".int8.tmp.onnx")
+    quantize_dynamic(str(path), str(quantized_path), weight_type=QuantType.QInt8, per_channel=True,
+                     op_types_to_quantize=["Gemm", "MatMul"], nodes_to_exclude=keep)  # fmt: skip
+    quantized = onnx.load(str(quantized_path))
+    quantized_path.unlink()
+    names = [n.name for n in quantized.graph.node if n.op_type in QUANTIZED_OPS]
+    if not names or any(f in n for n in names for f in FLOAT_LAYERS):
+        raise RuntimeError(f"int8 export: unexpected quantized layers {names}")
+    scheme = {"scheme": "dynamic int8", "weights": "int8, symmetric, per output channel",
+              "activations": "uint8, per tensor, at run time", "float_layers": list(FLOAT_LAYERS),
+              "quantized_layers": len(names)}  # fmt: skip
+    quantized.ir_version = IR_VERSION
+    set_metadata(quantized, {p.key: p.value for p in proto.metadata_props} | {"quantization": json.dumps(scheme)})
+    onnx.checker.check_model(quantized)
+    onnx.save(quantized, str(path))
+    return scheme
+
+
+def normwise_deviation(actual: np.ndarray, expected: np.ndarray) -> float:
+    """Largest |actual - expected| over the largest |expected| (the tolerance's measure)."""
+    expected = np.asarray(expected, dtype=np.float64)
+    return float(np.max(np.abs(np.asarray(actual, dtype=np.float64) - expected)) / np.max(np.abs(expected)))
+
+
+def quantized_tolerance(path: Path, golden: dict) -> dict:
+    """The normwise deviation of the int8 model at ``path`` from the golden's float32
+    PyTorch outputs (worst case and output), and the tolerance the golden states for it."""
+    session = ort_session(path)
+    worst = 0.0
+    for case in golden["cases"]:
+        feed = {"points": np.asarray(case["points"], np.float32), "mask": np.asarray(case["mask"], np.float32)}
+        for name, out in zip(OUTPUT_NAMES, session.run(None, feed)):
+            worst = max(worst, normwise_deviation(out, case[name]))
+    if worst > QUANTIZED_MAX_RTOL:
+        raise RuntimeError(f"int8 export: outputs deviate by {worst:.3g} of their scale (> {QUANTIZED_MAX_RTOL})")
+    return {"measured_rtol": worst, "rtol": QUANTIZED_TOLERANCE_MARGIN * worst,
+            "why": f"normwise, {QUANTIZED_TOLERANCE_MARGIN:g} x the deviation measured at export on these cases"}
 
 
 # --------------------------------------------------------------------------- flow files
@@ -226,15 +296,22 @@ def time_ort(path: Path, cfg: comp.CompilerConfig, views: int = TIMING_VIEWS, th
 # --------------------------------------------------------------------------- everything
 
 
-def export_all(model: PoseCompiler, out_dir: Path, name: str, version: str, trained_on: str) -> dict:
-    """Write ``<name>.onnx``, ``.flow.json``, ``.flow.golden.json`` and ``.golden.json``."""
+def export_all(model: PoseCompiler, out_dir: Path, name: str, version: str, trained_on: str, int8: bool = False) -> dict:
+    """Write ``<name>.onnx`` (``int8``: quantized), ``.flow.json``, ``.flow.golden.json``
+    and ``.golden.json`` (with an int8 model: its ``quantization`` and tolerance)."""
     onnx_path = out_dir / f"{name}.onnx"
     flow_name = f"{name}.flow.json"
     export_onnx(model, onnx_path, compiler_metadata(model.cfg, version, trained_on, flow_name))
     write_json(out_dir / flow_name, comp.flow_to_json(model.flow))
     write_json(out_dir / f"{name}.flow.golden.json", flow_golden(model.flow))
-    write_json(out_dir / f"{name}.golden.json", io_golden(model, synthetic_cases(model.cfg), onnx_path.name))
-    return {"onnx": str(onnx_path), "flow": str(out_dir / flow_name)}
+    golden = io_golden(model, synthetic_cases(model.cfg), onnx_path.name)
+    result = {"onnx": str(onnx_path), "flow": str(out_dir / flow_name)}
+    if int8:
+        scheme = quantize_int8(onnx_path)
+        golden["quantization"] = scheme | quantized_tolerance(onnx_path, golden)
+        result["quantization"] = golden["quantization"]
+    write_json(out_dir / f"{name}.golden.json", golden)
+    return result
 
 
 def main(argv=None) -> int:
@@ -246,10 +323,11 @@ def main(argv=None) -> int:
     parser.add_argument("--name", default=DEFAULT_NAME)
     parser.add_argument("--version", default=None, help="metadata version (default <toolkit version>+step<N>)")
     parser.add_argument("--no-timing", action="store_true")
+    parser.add_argument("--int8", action="store_true", help="serve the dynamic int8 quantization (quantize_int8)")
     args = parser.parse_args(argv)
     model, _, state = model_from_checkpoint(args.checkpoint)
     version = args.version or f"{__version__}+step{state.get('step', 0)}"
-    result = export_all(model, args.out_dir, args.name, version, describe_training(state))
+    result = export_all(model, args.out_dir, args.name, version, describe_training(state), int8=args.int8)
     if not args.no_timing:
         result["ort_timing"] = time_ort(Path(result["onnx"]), model.cfg)
     print(json.dumps(result, indent=2))

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import ctypes
 import dataclasses
 import json
 import math
@@ -531,17 +532,24 @@ def initial_weights(cfg: TrainConfig, model: torch.nn.Module) -> dict | None:
     if not is_shallower(cfg.model, source):
         raise ValueError(
             f"init_from {path}: its model configuration differs from this run's in more than "
-            f"the number of point or spatiotemporal blocks (which may only shrink)")
+            f"the number of point or spatiotemporal blocks (which may only shrink) and the point "
+            f"attention (which may only be dropped)")
     model.load_state_dict({key: state["model"][key] for key in model.state_dict()})
     return {"path": cfg.init_from, "step": state["step"],
-            "blocks_from": {"point_blocks": source.point_blocks, "st_blocks": source.st_blocks}}
+            "blocks_from": {"point_blocks": source.point_blocks, "st_blocks": source.st_blocks,
+                            "point_attention": source.point_attention}}  # fmt: skip
 
 
 def is_shallower(model: CompilerConfig, source: CompilerConfig) -> bool:
-    """Whether ``model`` is ``source`` with fewer point or spatiotemporal blocks and nothing
-    else changed: a shallower fine-tune keeps the first blocks and every other weight."""
-    same_otherwise = dataclasses.replace(model, point_blocks=source.point_blocks, st_blocks=source.st_blocks) == source
-    return same_otherwise and model.point_blocks <= source.point_blocks and model.st_blocks <= source.st_blocks
+    """Whether ``model`` is ``source`` with fewer point or spatiotemporal blocks, or without
+    its point attention, and nothing else changed: such a fine-tune keeps the first blocks
+    and every other weight."""
+    same_otherwise = dataclasses.replace(
+        model, point_blocks=source.point_blocks, st_blocks=source.st_blocks, point_attention=source.point_attention
+    ) == source  # fmt: skip
+    attention_kept_or_dropped = source.point_attention or not model.point_attention
+    return (same_otherwise and attention_kept_or_dropped
+            and model.point_blocks <= source.point_blocks and model.st_blocks <= source.st_blocks)  # fmt: skip
 
 
 def model_from_checkpoint(path: Path) -> tuple[PoseCompiler, TrainConfig, dict]:
@@ -569,6 +577,20 @@ class JsonlLog:
 
 def default_run_dir(cfg: TrainConfig) -> Path:
     return RUNS_DIR / cfg.name
+
+
+def release_freed_memory() -> None:
+    """Hand the heap memory freed since the last call back to the system (glibc's
+    ``malloc_trim``; elsewhere nothing). Each step frees activations and samples of
+    other shapes than the last; glibc keeps those pages, and a run of thousands of
+    steps grew by ~10 MB a step until the machine ran out of memory (measured: 22 GB
+    after 2,180 steps, flat at ~1.7 GB with a trim every 10 steps)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return
+    trim(0)
 
 
 def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
@@ -611,6 +633,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False) -> dict:
             raise FloatingPointError(f"non-finite loss at step {step}")
         done = step >= cfg.optim.steps or (step > cfg.optim.warmup_steps and schedule_progress(step, cfg.optim, elapsed) >= 1.0)
         if step % cfg.log_every == 0:
+            release_freed_memory()
             log.write({"event": "train", "step": step, "loss": window_loss / window_steps, "lr": lr,
                        "step_s": window_time / window_steps, "data_s": window_data / window_steps,
                        "elapsed_min": elapsed / 60.0, "items": int(batch["points"].shape[0]),
