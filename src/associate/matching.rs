@@ -280,9 +280,6 @@ const BONE_LIMITS_M: [(&str, &str, f64); 10] = [
     ("left_hip", "right_hip", 0.5),
 ];
 
-/// Fewest measurable bones a body is judged on.
-const MIN_BONES_JUDGED: usize = 2;
-
 /// Metres per rig unit, for the units a rig may state (`None`: unknown units).
 pub fn metres_per_unit(units: &str) -> Option<f64> {
     match units.trim().to_ascii_lowercase().as_str() {
@@ -313,23 +310,32 @@ impl BodyLimits {
         (!bones.is_empty()).then_some(BodyLimits { bones })
     }
 
-    /// Whether `joints` (rig units) can be one body: not when more than half of
-    /// the bones both of whose joints are given (at least [`MIN_BONES_JUDGED`])
-    /// are longer than their limits. Two people's joints put together make every
-    /// bone too long; one wrong joint of a real person makes one or two.
+    /// Whether `joints` (rig units) can be one body: not when the bones longer
+    /// than their limits do not all share one joint. One wrong joint of a real
+    /// person (an outlier, a guess behind an occluder) makes only bones that meet
+    /// at it too long; two people's joints put together make bones all over the
+    /// body too long (both upper arms and the shoulders, say).
     pub fn admits(&self, joints: &[Option<Vector3<f64>>]) -> bool {
-        let (judged, too_long) = self
+        let too_long: Vec<(usize, usize)> = self
             .bones
             .iter()
-            .filter_map(|&(a, b, longest)| {
-                let pa = joints.get(a).copied().flatten()?;
-                let pb = joints.get(b).copied().flatten()?;
-                Some((pa - pb).norm() > longest)
+            .filter(|&&(a, b, longest)| {
+                match (
+                    joints.get(a).copied().flatten(),
+                    joints.get(b).copied().flatten(),
+                ) {
+                    (Some(pa), Some(pb)) => (pa - pb).norm() > longest,
+                    _ => false,
+                }
             })
-            .fold((0, 0), |(n, long), exceeds| {
-                (n + 1, long + usize::from(exceeds))
-            });
-        judged < MIN_BONES_JUDGED || 2 * too_long <= judged
+            .map(|&(a, b, _)| (a, b))
+            .collect();
+        match too_long.first() {
+            None => true,
+            Some(&(a, b)) => [a, b]
+                .iter()
+                .any(|&j| too_long.iter().all(|&(x, y)| x == j || y == j)),
+        }
     }
 }
 
@@ -982,16 +988,18 @@ mod tests {
         assert!(!m.admits(&person), "a body in mm read as metres is a giant");
         let giant: Vec<Option<Vector3<f64>>> = person.iter().map(|p| p.map(|p| p * 3.0)).collect();
         assert!(!mm.admits(&giant));
-        // one bone cannot judge a body ...
-        let mut partial = giant.clone();
-        for joint in partial.iter_mut().skip(3) {
+        // one wrong joint of a real person (a far-off elbow: both its bones too
+        // long) is not two people ...
+        let mut one_wrong = person.clone();
+        one_wrong[3] = one_wrong[3].map(|p| p + Vector3::new(0.0, 900.0, 0.0));
+        assert!(mm.admits(&one_wrong));
+        // ... but too-long bones that meet nowhere are: both upper arms and the
+        // shoulders of a giant seen from its shoulders and elbows only
+        let mut upper_body = giant.clone();
+        for joint in upper_body.iter_mut().skip(5) {
             *joint = None;
         }
-        assert!(mm.admits(&partial), "shoulder–elbow alone");
-        // ... and one wrong joint of a real person (a far-off wrist) is not two people
-        let mut one_wrong = person.clone();
-        one_wrong[5] = one_wrong[5].map(|p| p + Vector3::new(0.0, 900.0, 0.0));
-        assert!(mm.admits(&one_wrong));
+        assert!(!mm.admits(&upper_body));
     }
 
     #[test]
