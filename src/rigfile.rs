@@ -197,33 +197,19 @@ fn take_field<'a>(path: &Path, take: &'a Value, name: &str) -> Result<&'a Value,
         .ok_or_else(|| input_error(path, format!("no `{name}`")))
 }
 
-/// A run result's joint names and camera names.
-fn joints_and_cameras(
+/// A run result's joint names and, per calibration camera, its index among the
+/// result's cameras (a calibration camera the result lacks is an error).
+fn joints_and_camera_order(
     path: &Path,
     take: &Value,
-) -> Result<(Vec<String>, Vec<String>), RigFileError> {
+    specs: &[CameraSpec],
+) -> Result<(Vec<String>, Vec<usize>), RigFileError> {
     let strings = |name: &str| -> Result<Vec<String>, RigFileError> {
         serde_json::from_value(take_field(path, take, name)?.clone())
             .map_err(|e| input_error(path, format!("{name}: {e}")))
     };
-    Ok((strings("joints")?, strings("cameras")?))
-}
-
-/// The `/v1/triangulate` request of a `upose3d run` result, its cameras matched by name.
-fn request_from_take(
-    path: &Path,
-    take: &Value,
-    specs: &[CameraSpec],
-) -> Result<TriangulateRequest, RigFileError> {
-    let field = |name: &str| take_field(path, take, name);
-    let (joints, names) = joints_and_cameras(path, take)?;
-    type PerView<T> = Vec<Vec<Option<Vec<Option<T>>>>>;
-    let keypoints: PerView<[f64; 2]> = serde_json::from_value(field("keypoints2d")?.clone())
-        .map_err(|e| input_error(path, format!("keypoints2d: {e}")))?;
-    let sigma: PerView<[f64; 2]> = serde_json::from_value(field("sigma2d")?.clone()).map_err(|e| {
-        input_error(path, format!("sigma2d: {e} (results of upose3d run before rig refinement lack it: run again)"))
-    })?;
-    let order: Vec<usize> = specs
+    let (joints, names) = (strings("joints")?, strings("cameras")?);
+    let order = specs
         .iter()
         .map(|spec| {
             names.iter().position(|n| *n == spec.name).ok_or_else(|| {
@@ -237,6 +223,34 @@ fn request_from_take(
             })
         })
         .collect::<Result<_, _>>()?;
+    Ok((joints, order))
+}
+
+/// The request of a run result's frames (its cameras come from the calibration).
+fn request_of(joints: Vec<String>, frames: Vec<FrameInput>) -> TriangulateRequest {
+    TriangulateRequest {
+        cameras: None,
+        rig: None,
+        joints,
+        frames,
+        options: TriangulateOptions::default(),
+    }
+}
+
+/// The `/v1/triangulate` request of a `upose3d run` result, its cameras matched by name.
+fn request_from_take(
+    path: &Path,
+    take: &Value,
+    specs: &[CameraSpec],
+) -> Result<TriangulateRequest, RigFileError> {
+    let field = |name: &str| take_field(path, take, name);
+    let (joints, order) = joints_and_camera_order(path, take, specs)?;
+    type PerView<T> = Vec<Vec<Option<Vec<Option<T>>>>>;
+    let keypoints: PerView<[f64; 2]> = serde_json::from_value(field("keypoints2d")?.clone())
+        .map_err(|e| input_error(path, format!("keypoints2d: {e}")))?;
+    let sigma: PerView<[f64; 2]> = serde_json::from_value(field("sigma2d")?.clone()).map_err(|e| {
+        input_error(path, format!("sigma2d: {e} (results of upose3d run before rig refinement lack it: run again)"))
+    })?;
     let frames = keypoints
         .iter()
         .zip(&sigma)
@@ -255,13 +269,7 @@ fn request_from_take(
                 .collect(),
         })
         .collect();
-    Ok(TriangulateRequest {
-        cameras: None,
-        rig: None,
-        joints,
-        frames,
-        options: TriangulateOptions::default(),
-    })
+    Ok(request_of(joints, frames))
 }
 
 /// Per frame, camera and 2D person of a multi-person run result: a value per joint.
@@ -287,27 +295,28 @@ fn request_from_persons_take(
     specs: &[CameraSpec],
 ) -> Result<TriangulateRequest, RigFileError> {
     let field = |name: &str| take_field(path, take, name);
-    let parse = |name: &str| {
+    let parse = |name: &str, hint: &str| {
         serde_json::from_value::<PersonsPerView<[f64; 2]>>(field(name)?.clone())
-            .map_err(|e| input_error(path, format!("{name}: {e}")))
+            .map_err(|e| input_error(path, format!("{name}: {e}{hint}")))
     };
-    let (joints, names) = joints_and_cameras(path, take)?;
-    let keypoints = parse("persons2d")?;
-    let sigma = parse("persons_sigma2d").map_err(|e| {
-        input_error(path, format!("{e} (multi-person results of upose3d run before rig refinement from them lack it: run again)"))
-    })?;
+    let (joints, order) = joints_and_camera_order(path, take, specs)?;
+    let keypoints = parse("persons2d", "")?;
+    let sigma = parse(
+        "persons_sigma2d",
+        " (multi-person results of upose3d run before rig refinement from them lack it: run again)",
+    )?;
     let frames: Vec<PersonsFrame> = serde_json::from_value(field("frames")?.clone())
         .map_err(|e| input_error(path, format!("frames: {e}")))?;
-    let view_of = |spec: &CameraSpec| names.iter().position(|n| *n == spec.name);
     let mut inputs = Vec::new();
     for (f, frame) in frames.iter().enumerate() {
         for person in &frame.persons {
             let views = specs
                 .iter()
-                .map(|spec| {
-                    let chosen = view_of(spec).zip(person.views_2d.get(&spec.name));
+                .zip(&order)
+                .map(|(spec, &view)| {
+                    let chosen = person.views_2d.get(&spec.name).map(|&p| (view, p));
                     let pick = |per_view: &PersonsPerView<[f64; 2]>| {
-                        chosen.and_then(|(view, &p)| per_view.get(f)?.get(view)?.get(p).cloned())
+                        chosen.and_then(|(view, p)| per_view.get(f)?.get(view)?.get(p).cloned())
                     };
                     view_input(
                         spec,
@@ -320,13 +329,7 @@ fn request_from_persons_take(
             inputs.push(FrameInput { views });
         }
     }
-    Ok(TriangulateRequest {
-        cameras: None,
-        rig: None,
-        joints,
-        frames: inputs,
-        options: TriangulateOptions::default(),
-    })
+    Ok(request_of(joints, inputs))
 }
 
 /// One view of a run result: keypoints where both a pixel and a sigma are given.
