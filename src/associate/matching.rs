@@ -162,6 +162,12 @@ fn box_diagonal<const D: usize>(points: &[Option<SVector<f64, D>>]) -> f64 {
 /// A pair closer than this fraction of its size (median joint distance) to a
 /// person found with more views is that person seen wrongly.
 const DUPLICATE_FRACTION: f64 = 0.15;
+/// A pair's member is a person found with more views, who has no one in the
+/// member's view, when its cost against that person is within this times the
+/// threshold: looser than the growth test (on the synthetic multi-person set,
+/// such views of an occluded actor sit at 1.7–2.0 times it, other people's at 2.6
+/// and beyond).
+const UNSEEN_VIEW_FACTOR: f64 = 2.5;
 /// Fraction of a pair's expected box in a further view that some person there
 /// must cover for the pair to be believed (hidden behind, or seen wrongly).
 const MIN_COVERED_FRACTION: f64 = 0.3;
@@ -467,7 +473,7 @@ impl<'a> Associator<'a> {
             median_distance(&joints, &group.joints, 1)
                 .is_some_and(|d| d < DUPLICATE_FRACTION * size)
         });
-        if duplicates {
+        if duplicates || self.takes_an_unseen_view(prepared, pair, accepted) {
             return false;
         }
         prepared.iter().enumerate().all(|(view, persons)| {
@@ -497,6 +503,32 @@ impl<'a> Associator<'a> {
                 PixelBox::of(&person.undistorted)
                     .is_some_and(|b| expected.covered_fraction(&b) >= MIN_COVERED_FRACTION)
             })
+        })
+    }
+
+    /// Whether a member of the pair is, by its cost, a person found with more
+    /// views where that person's own match is missing: that
+    /// 2D person is the accepted one seen wrongly (occluded, partly replaced),
+    /// and pairing it with someone else's view (a bystander's, whose rays meet
+    /// it along an epipolar line) would make a person who is not there.
+    fn takes_an_unseen_view(
+        &self,
+        prepared: &[Vec<Prepared>],
+        pair: &Group,
+        accepted: &[Group],
+    ) -> bool {
+        let loose = UNSEEN_VIEW_FACTOR * self.params.max_relative_error;
+        pair.members.iter().enumerate().any(|(view, member)| {
+            let Some(person) = member.and_then(|p| prepared[view].get(p)) else {
+                return false;
+            };
+            accepted
+                .iter()
+                .filter(|group| group.members[view].is_none())
+                .any(|group| {
+                    self.member_cost(view, person, &group.joints)
+                        .is_some_and(|cost| cost <= loose)
+                })
         })
     }
 
@@ -1054,6 +1086,60 @@ mod tests {
         let mut found = group_bodies(&association, &owners);
         found.sort();
         assert_eq!(found, vec![0, 1]);
+    }
+
+    #[test]
+    fn a_pair_is_refused_when_it_takes_a_found_persons_view_that_person_lacks() {
+        let cameras = ring(4);
+        let actor = body(0.0, 0.0, 0.0);
+        let other = body(1800.0, 900.0, 0.0);
+        let (mut views, _) = scene(&cameras, &[actor.clone(), other.clone()]);
+        // cam03 sees the actor 12 % of its size lower: beyond the threshold its
+        // group grows by (10 %), within the looser one a view's person is
+        // judged by (15 %).
+        let index = |view: usize, body: &[Vector3<f64>]| {
+            views[view]
+                .iter()
+                .position(|p| *p == observe(&cameras[view], body))
+                .expect("listed")
+        };
+        let (actor_in_3, other_in_3) = (index(3, &actor), index(3, &other));
+        let (actor_in_0, other_in_0) = (index(0, &actor), index(0, &other));
+        let actor_members: Vec<Option<usize>> =
+            (0..4).map(|v| (v < 3).then(|| index(v, &actor))).collect();
+        let size = Prepared::new(&cameras[3], &views[3][actor_in_3]).size;
+        for keypoint in views[3][actor_in_3].iter_mut().flatten() {
+            keypoint[1] += 0.12 * size;
+        }
+        let associator = Associator::new(&cameras, AssociationParams::default());
+        let prepared: Vec<Vec<Prepared>> = cameras
+            .iter()
+            .zip(&views)
+            .map(|(camera, persons)| persons.iter().map(|p| Prepared::new(camera, p)).collect())
+            .collect();
+        let found = associator
+            .hypothesis(&prepared, actor_members)
+            .expect("the actor in three views");
+        let pair = |first: usize, third: usize| Group {
+            members: vec![Some(first), None, None, Some(third)],
+            joints: vec![None; actor.len()],
+            cost: 0.0,
+        };
+        let accepted = std::slice::from_ref(&found);
+        assert!(associator.takes_an_unseen_view(
+            &prepared,
+            &pair(other_in_0, actor_in_3),
+            accepted
+        ));
+        assert!(
+            !associator.takes_an_unseen_view(&prepared, &pair(actor_in_0, other_in_3), accepted),
+            "cam00's member is the actor's, but the actor has one there"
+        );
+        assert!(!associator.takes_an_unseen_view(
+            &prepared,
+            &pair(other_in_0, other_in_3),
+            accepted
+        ));
     }
 
     #[test]

@@ -1,8 +1,9 @@
 //! Several people per view with the BlazePose pair: every detection the
 //! detector keeps after NMS (not only the best), each person's crop tracked
 //! from its previous frame's landmarks, new people picked up by the detector on
-//! every frame, a lost track re-detected at once, and two crops that converged
-//! on one person kept once. Which 2D person is which across views is the
+//! every frame, a lost track re-detected at once, two crops that converged
+//! on one person kept once, and (for a clip held whole) people the detector
+//! first found after its first frame tracked back to where they came in. Which 2D person is which across views is the
 //! association's business (`associate`), not this module's.
 
 use std::sync::Arc;
@@ -86,6 +87,41 @@ pub fn view_crops(
         }
     }
     (crops, retries)
+}
+
+/// The crops to try one frame earlier in a view: the people of `later` (the
+/// view's poses one frame on) whom none of `earlier` (its poses in the earlier
+/// frame) is, each at the ROI its own landmarks give, while the view holds fewer
+/// than `max` people.
+pub fn backward_crops(later: &[PersonPose], earlier: &[PersonPose], max: usize) -> Vec<Roi> {
+    let room = max.saturating_sub(earlier.len());
+    later
+        .iter()
+        .map(landmark_roi)
+        .filter(|roi| !earlier.iter().any(|e| same_person(&landmark_roi(e), roi)))
+        .take(room)
+        .collect()
+}
+
+/// `existing` and, after them, the poses `found` by tracking back that repeat
+/// none of them, at most `max` in all.
+pub fn with_tracked_back(
+    existing: Vec<PersonPose>,
+    found: Vec<PersonPose>,
+    max: usize,
+) -> Vec<PersonPose> {
+    let mut kept = existing;
+    for pose in found {
+        if kept.len() < max && !kept.iter().any(|k| is_repeat(k, &pose)) {
+            kept.push(pose);
+        }
+    }
+    kept
+}
+
+/// Where a pose's own landmarks put its person (the crop it ran on, without them).
+fn landmark_roi(pose: &PersonPose) -> Roi {
+    pose.next_roi.unwrap_or(pose.roi)
 }
 
 /// Whether two crops are centred on one person.
@@ -185,6 +221,37 @@ impl BlazePose {
     }
 }
 
+impl BlazePose {
+    /// The landmark model on crops carried from a neighbouring frame (no
+    /// detector): per view, the poses of the crops that found a person.
+    pub async fn track_persons(
+        &self,
+        images: &[Arc<RgbImage>],
+        crops: &[Vec<Roi>],
+    ) -> Result<Vec<Vec<PersonPose>>, EstimatorError> {
+        let jobs: Vec<CropJob> = crops
+            .iter()
+            .enumerate()
+            .take(images.len())
+            .flat_map(|(view, rois)| {
+                rois.iter().map(move |&roi| CropJob {
+                    view,
+                    roi,
+                    source: RoiSource::Tracking,
+                    detection_score: None,
+                })
+            })
+            .collect();
+        let mut by_view: Vec<Vec<PersonPose>> = vec![Vec::new(); images.len()];
+        for (job, pose) in jobs.iter().zip(self.landmarks_batch(images, &jobs).await?) {
+            if let ViewPose::Person(person) = pose {
+                by_view[job.view].push(*person);
+            }
+        }
+        Ok(by_view)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use nalgebra::Vector2;
@@ -251,6 +318,36 @@ mod tests {
         assert_eq!(kept.len(), 2);
         assert_eq!(kept[0].pose_score, 0.9);
         assert_eq!(kept[1].pose_score, 0.95);
+    }
+
+    #[test]
+    fn only_people_new_to_the_earlier_frame_are_tracked_back() {
+        let later = [pose_at(100.0, 100.0, 0.9), pose_at(600.0, 100.0, 0.9)];
+        let earlier = [pose_at(105.0, 98.0, 0.9)];
+        let crops = backward_crops(&later, &earlier, 4);
+        assert_eq!(crops.len(), 1);
+        assert_eq!(crops[0].centre, later[1].roi.centre);
+        assert!(
+            backward_crops(&later, &earlier, 1).is_empty(),
+            "the view is full"
+        );
+        assert_eq!(backward_crops(&later, &[], 4).len(), 2);
+        assert!(backward_crops(&[], &earlier, 4).is_empty());
+    }
+
+    #[test]
+    fn tracked_back_poses_join_unless_repeated_or_over_the_limit() {
+        let existing = vec![pose_at(100.0, 100.0, 0.9)];
+        let found = vec![
+            pose_at(102.0, 101.0, 0.95), // the existing person again
+            pose_at(600.0, 100.0, 0.8),
+            pose_at(1200.0, 100.0, 0.8),
+        ];
+        let kept = with_tracked_back(existing.clone(), found.clone(), 4);
+        assert_eq!(kept.len(), 3);
+        assert_eq!(kept[0].pose_score, 0.9, "existing poses stay first");
+        assert_eq!(kept[1].roi.centre, found[1].roi.centre);
+        assert_eq!(with_tracked_back(existing, found, 2).len(), 2);
     }
 
     #[test]

@@ -12,6 +12,7 @@ use nalgebra::Vector2;
 use super::error::PipelineError;
 use super::images::{decode_frame, PosePlan, ViewImage};
 use crate::density::ResidualModel;
+use crate::estimator::persons::{backward_crops, with_tracked_back};
 use crate::estimator::{
     BlazePose, CropRequest, Keypoint2d, MirrorCheck, PersonPose, PersonsTracker, RleEstimator, Roi,
     Tracker, ViewPose,
@@ -230,8 +231,9 @@ pub async fn estimate_2d_tracked(
 
 /// Up to `max_persons` BlazePose poses of every view of every frame (camera
 /// order; empty where a view had no image or nobody), each person's crop
-/// tracked from its previous frame. Left/right mirrors are checked later, per
-/// associated person (`PersonsClip::with_mirror_check`).
+/// tracked from its previous frame, and people found late tracked back
+/// ([`track_back`]). Left/right mirrors are checked later, per associated
+/// person (`PersonsClip::with_mirror_check`).
 pub async fn estimate_2d_persons(
     blazepose: &BlazePose,
     plan: &PosePlan,
@@ -239,7 +241,52 @@ pub async fn estimate_2d_persons(
     warnings: &mut Vec<String>,
 ) -> Result<(Vec<Vec<Vec<PersonPose>>>, Stage2dTimes), PipelineError> {
     let mut tracker = PersonsTracker::new(plan.cameras.len());
-    estimate_2d_persons_tracked(blazepose, plan, max_persons, &mut tracker, warnings).await
+    let (mut poses, mut times) =
+        estimate_2d_persons_tracked(blazepose, plan, max_persons, &mut tracker, warnings).await?;
+    track_back(blazepose, plan, max_persons, &mut poses, &mut times).await?;
+    Ok((poses, times))
+}
+
+/// People the detector first found after the clip's first frame (a person it
+/// missed while they were half hidden or small), tracked back from frame to
+/// frame until their crop holds nobody or the view is full: the clip is held
+/// whole, so its early frames need not lose whom the forward pass found late.
+/// Only frames with such a crop are decoded again.
+async fn track_back(
+    blazepose: &BlazePose,
+    plan: &PosePlan,
+    max_persons: usize,
+    poses: &mut [Vec<Vec<PersonPose>>],
+    times: &mut Stage2dTimes,
+) -> Result<(), PipelineError> {
+    for f in (0..poses.len().saturating_sub(1)).rev() {
+        let crops: Vec<Vec<Roi>> = poses[f + 1]
+            .iter()
+            .zip(&poses[f])
+            .map(|(later, earlier)| backward_crops(later, earlier, max_persons))
+            .collect();
+        if crops.iter().all(Vec::is_empty) {
+            continue;
+        }
+        // The forward pass already reported this frame's decoding problems.
+        let (frame, present) = timed_frame(plan, f, &mut Vec::new(), times).await?;
+        let started = Instant::now();
+        let images: Vec<Arc<RgbImage>> = present
+            .iter()
+            .filter_map(|&c| frame[c].as_ref().map(|v| Arc::clone(&v.image)))
+            .collect();
+        let present_crops: Vec<Vec<Roi>> = present.iter().map(|&c| crops[c].clone()).collect();
+        let found = blazepose
+            .track_persons(&images, &present_crops)
+            .await
+            .map_err(|e| PipelineError::internal(format!("2D estimator: {e}")))?;
+        for (&c, found) in present.iter().zip(found) {
+            let existing = std::mem::take(&mut poses[f][c]);
+            poses[f][c] = with_tracked_back(existing, found, max_persons);
+        }
+        times.estimate += started.elapsed();
+    }
+    Ok(())
 }
 
 /// [`estimate_2d_persons`] continuing `tracker` (its crops per plan camera),
