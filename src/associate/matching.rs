@@ -286,6 +286,10 @@ const BONE_LIMITS_M: [(&str, &str, f64); 10] = [
     ("left_hip", "right_hip", 0.5),
 ];
 
+/// The first this many of [`BONE_LIMITS_M`] are limb bones, near joint first;
+/// the rest are the shoulder and hip widths.
+const LIMB_BONES: usize = 8;
+
 /// Metres per rig unit, for the units a rig may state (`None`: unknown units).
 pub fn metres_per_unit(units: &str) -> Option<f64> {
     match units.trim().to_ascii_lowercase().as_str() {
@@ -300,7 +304,8 @@ pub fn metres_per_unit(units: &str) -> Option<f64> {
 /// plausible length in rig units.
 #[derive(Clone, Debug, PartialEq)]
 pub struct BodyLimits {
-    bones: Vec<(usize, usize, f64)>,
+    /// Near joint, far joint, longest length, whether a limb bone.
+    bones: Vec<(usize, usize, f64, bool)>,
 }
 
 impl BodyLimits {
@@ -309,23 +314,21 @@ impl BodyLimits {
     pub fn for_joints(joints: &[String], units: &str) -> Option<Self> {
         let scale = metres_per_unit(units)?;
         let index = |name: &str| joints.iter().position(|j| j == name);
-        let bones: Vec<(usize, usize, f64)> = BONE_LIMITS_M
+        let bones: Vec<(usize, usize, f64, bool)> = BONE_LIMITS_M
             .iter()
-            .filter_map(|(a, b, metres)| Some((index(a)?, index(b)?, metres / scale)))
+            .enumerate()
+            .filter_map(|(i, (a, b, metres))| {
+                Some((index(a)?, index(b)?, metres / scale, i < LIMB_BONES))
+            })
             .collect();
         (!bones.is_empty()).then_some(BodyLimits { bones })
     }
 
-    /// Whether `joints` (rig units) can be one body: not when the bones longer
-    /// than their limits do not all share one joint. One wrong joint of a real
-    /// person (an outlier, a guess behind an occluder) makes only bones that meet
-    /// at it too long; two people's joints put together make bones all over the
-    /// body too long (both upper arms and the shoulders, say).
-    pub fn admits(&self, joints: &[Option<Vector3<f64>>]) -> bool {
-        let too_long: Vec<(usize, usize)> = self
-            .bones
+    /// The bones of `joints` (rig units) longer than their limits.
+    fn too_long(&self, joints: &[Option<Vector3<f64>>]) -> Vec<(usize, usize, bool)> {
+        self.bones
             .iter()
-            .filter(|&&(a, b, longest)| {
+            .filter(|&&(a, b, longest, _)| {
                 match (
                     joints.get(a).copied().flatten(),
                     joints.get(b).copied().flatten(),
@@ -334,13 +337,54 @@ impl BodyLimits {
                     _ => false,
                 }
             })
-            .map(|&(a, b, _)| (a, b))
+            .map(|&(a, b, _, limb)| (a, b, limb))
+            .collect()
+    }
+
+    /// The joints of one solved person no body could have where they are: of
+    /// each bone longer than its limit, the joint that another too-long bone also
+    /// meets (an elbow both of whose bones are too long), else a limb's far end
+    /// (the wrist of a too-long forearm: a limb bone is listed near end first).
+    /// A too-long shoulder or hip width alone says nothing of which side is
+    /// wrong and drops neither.
+    pub fn impossible_joints(&self, joints: &[Option<Vector3<f64>>]) -> Vec<usize> {
+        let too_long = self.too_long(joints);
+        let shared = |j: usize| {
+            too_long
+                .iter()
+                .filter(|&&(x, y, _)| x == j || y == j)
+                .count()
+                > 1
+        };
+        let mut dropped: Vec<usize> = too_long
+            .iter()
+            .filter_map(|&(a, b, limb)| {
+                if shared(a) {
+                    Some(a)
+                } else if shared(b) {
+                    Some(b)
+                } else {
+                    limb.then_some(b)
+                }
+            })
             .collect();
+        dropped.sort_unstable();
+        dropped.dedup();
+        dropped
+    }
+
+    /// Whether `joints` (rig units) can be one body: not when the bones longer
+    /// than their limits do not all share one joint. One wrong joint of a real
+    /// person (an outlier, a guess behind an occluder) makes only bones that meet
+    /// at it too long; two people's joints put together make bones all over the
+    /// body too long (both upper arms and the shoulders, say).
+    pub fn admits(&self, joints: &[Option<Vector3<f64>>]) -> bool {
+        let too_long = self.too_long(joints);
         match too_long.first() {
             None => true,
-            Some(&(a, b)) => [a, b]
+            Some(&(a, b, _)) => [a, b]
                 .iter()
-                .any(|&j| too_long.iter().all(|&(x, y)| x == j || y == j)),
+                .any(|&j| too_long.iter().all(|&(x, y, _)| x == j || y == j)),
         }
     }
 }
@@ -1032,6 +1076,28 @@ mod tests {
             *joint = None;
         }
         assert!(!mm.admits(&upper_body));
+    }
+
+    #[test]
+    fn a_joint_no_body_could_have_is_the_one_its_too_long_bones_point_to() {
+        let names = body_joint_names();
+        let mm = BodyLimits::for_joints(&names, "mm").expect("limits");
+        let person: Vec<Option<Vector3<f64>>> = body(0.0, 0.0, 0.2).into_iter().map(Some).collect();
+        assert!(mm.impossible_joints(&person).is_empty());
+        let moved = |joint: usize| {
+            let mut p = person.clone();
+            p[joint] = p[joint].map(|q| q + Vector3::new(0.0, 900.0, 0.0));
+            p
+        };
+        // a far-off elbow (index 3) makes both its bones too long: the elbow goes
+        assert_eq!(mm.impossible_joints(&moved(3)), vec![3]);
+        // a far-off wrist (index 5) makes its forearm too long: the wrist goes
+        assert_eq!(mm.impossible_joints(&moved(5)), vec![5]);
+        // the same person in metres is judged in metres
+        let in_metres: Vec<Option<Vector3<f64>>> =
+            moved(5).iter().map(|p| p.map(|p| p / 1000.0)).collect();
+        let m = BodyLimits::for_joints(&names, "m").expect("limits");
+        assert_eq!(m.impossible_joints(&in_metres), vec![5]);
     }
 
     #[test]

@@ -103,6 +103,21 @@ pub fn backward_crops(later: &[PersonPose], earlier: &[PersonPose], max: usize) 
         .collect()
 }
 
+/// Per view, [`backward_crops`] of a frame (`later`: the next frame's poses per
+/// view); `None` when no view has one.
+pub fn frame_backward_crops(
+    later: &[Vec<PersonPose>],
+    earlier: &[Vec<PersonPose>],
+    max: usize,
+) -> Option<Vec<Vec<Roi>>> {
+    let crops: Vec<Vec<Roi>> = later
+        .iter()
+        .zip(earlier)
+        .map(|(later, earlier)| backward_crops(later, earlier, max))
+        .collect();
+    crops.iter().any(|c| !c.is_empty()).then_some(crops)
+}
+
 /// `existing` and, after them, the poses `found` by tracking back that repeat
 /// none of them, at most `max` in all.
 pub fn with_tracked_back(
@@ -249,6 +264,23 @@ impl BlazePose {
             }
         }
         Ok(by_view)
+    }
+
+    /// Tracks back into one frame (`images` and its poses `earlier`, per view):
+    /// the people of `crops` ([`frame_backward_crops`]) that its images show
+    /// join its poses ([`with_tracked_back`]).
+    pub async fn add_tracked_back(
+        &self,
+        images: &[Arc<RgbImage>],
+        crops: &[Vec<Roi>],
+        earlier: &mut [Vec<PersonPose>],
+        max: usize,
+    ) -> Result<(), EstimatorError> {
+        let found = self.track_persons(images, crops).await?;
+        for (poses, found) in earlier.iter_mut().zip(found) {
+            *poses = with_tracked_back(std::mem::take(poses), found, max);
+        }
+        Ok(())
     }
 }
 

@@ -8,7 +8,7 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-use nalgebra::Vector2;
+use nalgebra::{Vector2, Vector3};
 use rayon::prelude::*;
 
 use super::clip::{
@@ -25,8 +25,8 @@ use crate::associate::{
 use crate::camera::{Camera, CameraSpec};
 use crate::estimator::{Keypoint2d, MirrorCheck};
 use crate::schema::{
-    PersonOutput, PersonsFrameOutput, TrackOutput, TriangulateOptions, TriangulateRequest,
-    UnmatchedOutput, UnmatchedReason, ViewInput,
+    FrameOutput, PersonOutput, PersonsFrameOutput, TrackOutput, TriangulateOptions,
+    TriangulateRequest, UnmatchedOutput, UnmatchedReason, ViewInput,
 };
 use crate::triangulate::mle::{Solver3d, ViewKeypoints};
 
@@ -503,6 +503,7 @@ impl Pipeline {
             .collect();
         let mut tracks = Vec::with_capacity(by_id.len());
         let mut warnings: Vec<String> = Vec::new();
+        let limits = BodyLimits::for_joints(&clip.joints, &clip.units);
         for (id, members_by_frame) in &by_id {
             let (Some(&first), Some(&last)) = (
                 members_by_frame.keys().next(),
@@ -529,16 +530,25 @@ impl Pipeline {
                     warnings.push(warning);
                 }
             }
-            for (offset, pose) in solved.frames.into_iter().enumerate() {
+            let mut dropped = 0;
+            for (offset, mut pose) in solved.frames.into_iter().enumerate() {
                 let f = first + offset;
                 let Some(members) = members_by_frame.get(&f) else {
                     continue;
                 };
+                if let Some(limits) = &limits {
+                    dropped += drop_impossible_joints(limits, &mut pose);
+                }
                 frames[f].persons.push(PersonOutput {
                     id: *id,
                     pose,
                     views_2d: clip.views_2d(members),
                 });
+            }
+            if dropped > 0 {
+                warnings.push(format!(
+                    "person {id}: {dropped} joint(s) left out where a bone to them would be longer than any human's"
+                ));
             }
             tracks.push(TrackOutput {
                 id: *id,
@@ -560,4 +570,24 @@ impl Pipeline {
             },
         ))
     }
+}
+
+/// Leaves out the joints of one person's frame that no body could have where
+/// they are ([`BodyLimits::impossible_joints`]: a wrist 1.3 m from its elbow);
+/// returns how many.
+fn drop_impossible_joints(limits: &BodyLimits, pose: &mut FrameOutput) -> usize {
+    let joints: Vec<Option<Vector3<f64>>> = pose
+        .keypoints3d
+        .iter()
+        .map(|p| p.map(Vector3::from))
+        .collect();
+    let impossible = limits.impossible_joints(&joints);
+    for &joint in &impossible {
+        pose.keypoints3d[joint] = None;
+        pose.covariance[joint] = None;
+        pose.reprojection_error_px[joint] = None;
+        pose.views_used[joint].clear();
+        pose.views_discounted[joint].clear();
+    }
+    impossible.len()
 }

@@ -12,7 +12,7 @@ use nalgebra::Vector2;
 use super::error::PipelineError;
 use super::images::{decode_frame, PosePlan, ViewImage};
 use crate::density::ResidualModel;
-use crate::estimator::persons::{backward_crops, with_tracked_back};
+use crate::estimator::persons::frame_backward_crops;
 use crate::estimator::{
     BlazePose, CropRequest, Keypoint2d, MirrorCheck, PersonPose, PersonsTracker, RleEstimator, Roi,
     Tracker, ViewPose,
@@ -260,14 +260,9 @@ async fn track_back(
     times: &mut Stage2dTimes,
 ) -> Result<(), PipelineError> {
     for f in (0..poses.len().saturating_sub(1)).rev() {
-        let crops: Vec<Vec<Roi>> = poses[f + 1]
-            .iter()
-            .zip(&poses[f])
-            .map(|(later, earlier)| backward_crops(later, earlier, max_persons))
-            .collect();
-        if crops.iter().all(Vec::is_empty) {
+        let Some(crops) = frame_backward_crops(&poses[f + 1], &poses[f], max_persons) else {
             continue;
-        }
+        };
         // The forward pass already reported this frame's decoding problems.
         let (frame, present) = timed_frame(plan, f, &mut Vec::new(), times).await?;
         let started = Instant::now();
@@ -276,14 +271,17 @@ async fn track_back(
             .filter_map(|&c| frame[c].as_ref().map(|v| Arc::clone(&v.image)))
             .collect();
         let present_crops: Vec<Vec<Roi>> = present.iter().map(|&c| crops[c].clone()).collect();
-        let found = blazepose
-            .track_persons(&images, &present_crops)
-            .await
-            .map_err(|e| PipelineError::internal(format!("2D estimator: {e}")))?;
-        for (&c, found) in present.iter().zip(found) {
-            let existing = std::mem::take(&mut poses[f][c]);
-            poses[f][c] = with_tracked_back(existing, found, max_persons);
+        let mut present_poses: Vec<Vec<PersonPose>> = present
+            .iter()
+            .map(|&c| std::mem::take(&mut poses[f][c]))
+            .collect();
+        let tracked = blazepose
+            .add_tracked_back(&images, &present_crops, &mut present_poses, max_persons)
+            .await;
+        for (&c, view) in present.iter().zip(present_poses) {
+            poses[f][c] = view;
         }
+        tracked.map_err(|e| PipelineError::internal(format!("2D estimator: {e}")))?;
         times.estimate += started.elapsed();
     }
     Ok(())

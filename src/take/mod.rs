@@ -15,7 +15,10 @@ use serde::Serialize;
 use thiserror::Error;
 
 use crate::camera::{cameras_from_specs, Camera, CameraSpec};
-use crate::estimator::{BlazePose, Keypoint2d, MirrorCheck, PersonsTracker, Tracker, ViewPose};
+use crate::estimator::persons::frame_backward_crops;
+use crate::estimator::{
+    BlazePose, Keypoint2d, MirrorCheck, PersonPose, PersonsTracker, Tracker, ViewPose,
+};
 use crate::export::viewer::{viewer_page, ViewerData};
 use crate::export::{
     write_bvh, write_c3d, write_trc, Keypoints2dByFrame, OutputFormat, Track, TrcAxes,
@@ -343,9 +346,57 @@ fn next_images(readers: &mut [FrameReader]) -> Option<Result<Vec<Arc<RgbImage>>,
     Some(Ok(images))
 }
 
+/// Decoded frames a take keeps to track people found late back into (all its
+/// cameras' images together): at most this many bytes ...
+pub const TRACK_BACK_BYTES: usize = 256 << 20;
+/// ... and at most this many frames.
+pub const MAX_TRACK_BACK_FRAMES: usize = 30;
+
+/// The last frames' images and poses (oldest first), newest included.
+type RecentFrames = std::collections::VecDeque<(Vec<Arc<RgbImage>>, Vec<Vec<PersonPose>>)>;
+
+/// How many frames before the newest a take can track back into, from the size
+/// of one frame's images.
+fn track_back_depth(images: &[Arc<RgbImage>]) -> usize {
+    let bytes: usize = images.iter().map(|i| i.as_raw().len()).sum();
+    (TRACK_BACK_BYTES / bytes.max(1)).min(MAX_TRACK_BACK_FRAMES)
+}
+
+/// Tracks the newest frame's people that the frames before it lack back
+/// through `recent`; returns how many frames before the newest gained someone.
+async fn track_back_recent(
+    blazepose: &BlazePose,
+    recent: &mut RecentFrames,
+    max_persons: usize,
+) -> Result<usize, crate::estimator::EstimatorError> {
+    let frames = recent.make_contiguous();
+    let mut changed = 0;
+    for i in (0..frames.len().saturating_sub(1)).rev() {
+        let (older, newer) = frames.split_at_mut(i + 1);
+        let (images, earlier) = &mut older[i];
+        let Some(crops) = frame_backward_crops(&newer[0].1, earlier, max_persons) else {
+            break;
+        };
+        blazepose
+            .add_tracked_back(images, &crops, earlier, max_persons)
+            .await?;
+        changed += 1;
+    }
+    Ok(changed)
+}
+
+/// Each view's persons' keypoints.
+fn persons_keypoints(poses: &[Vec<PersonPose>]) -> FramePersons2d {
+    poses
+        .iter()
+        .map(|view| view.iter().map(|p| p.keypoints.clone()).collect())
+        .collect()
+}
+
 /// Runs the 2D stage over every frame of every camera, tracking per camera: one
 /// person per view (`max_persons` 1, mirrored views relabelled) or up to
-/// `max_persons`.
+/// `max_persons`, people found late tracked back through the last frames
+/// (`TRACK_BACK_BYTES`, `MAX_TRACK_BACK_FRAMES`).
 pub async fn estimate_take_2d(
     blazepose: &BlazePose,
     mirror: &MirrorCheck,
@@ -356,6 +407,7 @@ pub async fn estimate_take_2d(
 ) -> Result<Take2d, TakeError> {
     let mut tracker = Tracker::new(readers.len());
     let mut persons_tracker = PersonsTracker::new(readers.len());
+    let mut recent = RecentFrames::new();
     let mut frames = Vec::new();
     let mut mirrored_views = Vec::new();
     while max_frames.is_none_or(|m| frames.len() < m) {
@@ -371,12 +423,19 @@ pub async fn estimate_take_2d(
                 .await
                 .map_err(estimator_error)?;
             persons_tracker.update(&poses);
-            frames.push(
-                poses
-                    .into_iter()
-                    .map(|view| view.into_iter().map(|p| p.keypoints).collect())
-                    .collect(),
-            );
+            frames.push(persons_keypoints(&poses));
+            let depth = track_back_depth(&images);
+            recent.push_back((images, poses));
+            while recent.len() > depth + 1 {
+                recent.pop_front();
+            }
+            let changed = track_back_recent(blazepose, &mut recent, max_persons)
+                .await
+                .map_err(estimator_error)?;
+            let newest = frames.len() - 1;
+            for back in 1..=changed {
+                frames[newest - back] = persons_keypoints(&recent[recent.len() - 1 - back].1);
+            }
         } else {
             let poses = blazepose
                 .estimate(&images, &tracker.crops())
