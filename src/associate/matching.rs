@@ -1,7 +1,7 @@
 //! Association of one frame: which 2D persons of different views are the same
 //! person. Every pair of persons in two views seeds a hypothesis when their
 //! keypoints triangulate consistently; a hypothesis grows by the person of each
-//! further view that its 3D reprojects onto; hypotheses are accepted greedily,
+//! further view that its 3D reprojects onto at its size; hypotheses are accepted greedily,
 //! most views first and then least cost, and never take two persons of one view
 //! or a person already taken. Errors are reprojection errors relative to the 2D
 //! person's size, so one threshold holds near and far from the cameras.
@@ -699,6 +699,8 @@ impl<'a> Associator<'a> {
                     };
                     if cost <= self.params.max_relative_error
                         && best.is_none_or(|(best_cost, _, _)| cost < best_cost)
+                        && (current.view_count() < MIN_SCALE_TEST_VIEWS
+                            || same_scale(candidate, projected))
                     {
                         best = Some((cost, view, person));
                     }
@@ -874,6 +876,49 @@ impl<'a> Associator<'a> {
         })
     }
 }
+
+/// Whether a view's person has the size the hypothesis has there: the median,
+/// over pairs of joints both have, of its distance over the projected distance
+/// is within [`MAX_SCALE_RATIO`] of 1. A person who lines up with the hypothesis
+/// in that view but stands a metre nearer or farther (a bystander in front of an
+/// actor the camera cannot see) is that much larger or smaller. Without enough
+/// pairs there is no test.
+fn same_scale(person: &Prepared, projected: &[Option<Option<Vector2<f64>>>]) -> bool {
+    let points: Vec<(Vector2<f64>, Vector2<f64>)> = person
+        .undistorted
+        .iter()
+        .zip(projected)
+        .filter_map(|(observed, projected)| Some(((*observed)?, (*projected)??)))
+        .collect();
+    let shortest = MIN_SCALE_PAIR_FRACTION * person.size;
+    let mut ratios: Vec<f64> = Vec::new();
+    for (i, (oi, pi)) in points.iter().enumerate() {
+        for (oj, pj) in &points[i + 1..] {
+            let expected = (pi - pj).norm();
+            if expected >= shortest {
+                ratios.push((oi - oj).norm() / expected);
+            }
+        }
+    }
+    if ratios.len() < MIN_SCALE_PAIRS {
+        return true;
+    }
+    median(&mut ratios).is_none_or(|r| r.ln().abs() <= MAX_SCALE_RATIO.ln())
+}
+
+/// Largest ratio of a member's size to the hypothesis' projected size (either
+/// way): a person 1 m nearer than one 4 m from the camera is 1.33 times its size.
+/// On the synthetic multi-person set 1.25–1.35 all give the same answer; 1.2 and
+/// below refuse real views of actors (two id switches).
+const MAX_SCALE_RATIO: f64 = 1.3;
+/// Joint pairs projected closer than this fraction of the person's size are not
+/// used for its scale (their ratio is mostly noise).
+const MIN_SCALE_PAIR_FRACTION: f64 = 0.2;
+/// Fewest views a hypothesis needs before its size is trusted for the scale
+/// test: two views' rays that meet at a narrow angle leave its depth loose.
+const MIN_SCALE_TEST_VIEWS: usize = 3;
+/// Fewest joint pairs a scale test needs.
+const MIN_SCALE_PAIRS: usize = 6;
 
 /// Whether a person's keypoint mean is near where a 3D mean projects.
 fn centroid_near(expected: &Vector2<f64>, person: &Prepared) -> bool {
@@ -1152,6 +1197,39 @@ mod tests {
         let mut found = group_bodies(&association, &owners);
         found.sort();
         assert_eq!(found, vec![0, 1]);
+    }
+
+    #[test]
+    fn a_view_of_another_size_than_the_hypothesis_is_another_person() {
+        let camera = &ring(4)[0];
+        let points = body(0.0, 0.0, 0.0);
+        let person = Prepared::new(camera, &observe(camera, &points));
+        let centre = person.centroid.expect("a centroid").0;
+        let projected = |scale: f64| -> Vec<Option<Option<Vector2<f64>>>> {
+            person
+                .undistorted
+                .iter()
+                .map(|p| p.map(|p| Some(centre + (p - centre) * scale)))
+                .collect()
+        };
+        assert!(same_scale(&person, &projected(1.0)));
+        assert!(same_scale(&person, &projected(1.1)));
+        assert!(same_scale(&person, &projected(0.9)));
+        assert!(
+            !same_scale(&person, &projected(1.5)),
+            "a person nearer the camera"
+        );
+        assert!(
+            !same_scale(&person, &projected(0.6)),
+            "a person farther away"
+        );
+        // three joints make three pairs: too few to judge
+        let few: Vec<Option<Option<Vector2<f64>>>> = projected(1.5)
+            .into_iter()
+            .enumerate()
+            .map(|(j, p)| if j < 3 { p } else { None })
+            .collect();
+        assert!(same_scale(&person, &few));
     }
 
     #[test]

@@ -582,12 +582,69 @@ fn drop_impossible_joints(limits: &BodyLimits, pose: &mut FrameOutput) -> usize 
         .map(|p| p.map(Vector3::from))
         .collect();
     let impossible = limits.impossible_joints(&joints);
+    // A method without covariances (dlt) or reprojection errors leaves those empty.
     for &joint in &impossible {
-        pose.keypoints3d[joint] = None;
-        pose.covariance[joint] = None;
-        pose.reprojection_error_px[joint] = None;
-        pose.views_used[joint].clear();
-        pose.views_discounted[joint].clear();
+        if let Some(point) = pose.keypoints3d.get_mut(joint) {
+            *point = None;
+        }
+        if let Some(covariance) = pose.covariance.get_mut(joint) {
+            *covariance = None;
+        }
+        if let Some(error) = pose.reprojection_error_px.get_mut(joint) {
+            *error = None;
+        }
+        if let Some(views) = pose.views_used.get_mut(joint) {
+            views.clear();
+        }
+        if let Some(views) = pose.views_discounted.get_mut(joint) {
+            views.clear();
+        }
     }
     impossible.len()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn names() -> Vec<String> {
+        ["left_shoulder", "left_elbow", "left_wrist"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect()
+    }
+
+    fn pose(covariances: bool) -> FrameOutput {
+        let joints = 3;
+        FrameOutput {
+            keypoints3d: vec![
+                Some([0.0, 0.0, 1400.0]),
+                Some([0.0, 0.0, 1120.0]),
+                Some([0.0, 0.0, 0.0]), // a wrist 1.12 m from its elbow
+            ],
+            covariance: if covariances {
+                vec![Some([1.0; 6]); joints]
+            } else {
+                Vec::new()
+            },
+            reprojection_error_px: Vec::new(),
+            views_used: vec![vec!["cam0".to_string(), "cam1".to_string()]; joints],
+            views_discounted: vec![Vec::new(); joints],
+        }
+    }
+
+    #[test]
+    fn a_joint_no_body_could_have_is_left_out_with_or_without_covariances() {
+        let limits = BodyLimits::for_joints(&names(), "mm").expect("limits");
+        for covariances in [true, false] {
+            let mut frame = pose(covariances);
+            assert_eq!(drop_impossible_joints(&limits, &mut frame), 1);
+            assert_eq!(frame.keypoints3d[2], None);
+            assert!(frame.views_used[2].is_empty());
+            assert!(frame.keypoints3d[1].is_some(), "the elbow stays");
+            if covariances {
+                assert_eq!(frame.covariance[2], None);
+            }
+        }
+    }
 }
