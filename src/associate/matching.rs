@@ -1,9 +1,9 @@
 //! Association of one frame: which 2D persons of different views are the same
 //! person. Every pair of persons in two views seeds a hypothesis when their
 //! keypoints triangulate consistently; a hypothesis grows by the person of each
-//! further view that its 3D reprojects onto at its size; hypotheses are accepted greedily,
-//! most views first and then least cost, and never take two persons of one view
-//! or a person already taken. Errors are reprojection errors relative to the 2D
+//! further view that its 3D reprojects onto at its size; hypotheses are accepted
+//! greedily, most views first and then least cost, and never take two persons of
+//! one view or a person already taken. Errors are reprojection errors relative to the 2D
 //! person's size, so one threshold holds near and far from the cameras.
 
 use nalgebra::{Matrix3, SVector, Vector2, Vector3};
@@ -326,17 +326,13 @@ impl BodyLimits {
 
     /// The bones of `joints` (rig units) longer than their limits.
     fn too_long(&self, joints: &[Option<Vector3<f64>>]) -> Vec<(usize, usize, bool)> {
+        let length = |a: usize, b: usize| {
+            let (pa, pb) = (joints.get(a).copied()??, joints.get(b).copied()??);
+            Some((pa - pb).norm())
+        };
         self.bones
             .iter()
-            .filter(|&&(a, b, longest, _)| {
-                match (
-                    joints.get(a).copied().flatten(),
-                    joints.get(b).copied().flatten(),
-                ) {
-                    (Some(pa), Some(pb)) => (pa - pb).norm() > longest,
-                    _ => false,
-                }
-            })
+            .filter(|&&(a, b, longest, _)| length(a, b).is_some_and(|l| l > longest))
             .map(|&(a, b, _, limb)| (a, b, limb))
             .collect()
     }
@@ -551,10 +547,10 @@ impl<'a> Associator<'a> {
     }
 
     /// Whether a member of the pair is, by its cost, a person found with more
-    /// views where that person's own match is missing: that
-    /// 2D person is the accepted one seen wrongly (occluded, partly replaced),
-    /// and pairing it with someone else's view (a bystander's, whose rays meet
-    /// it along an epipolar line) would make a person who is not there.
+    /// views where that person's own match is missing: that 2D person is the
+    /// accepted one seen wrongly (occluded, partly replaced), and pairing it with
+    /// someone else's view (a bystander's, whose rays meet it along an epipolar
+    /// line) would make a person who is not there.
     fn takes_an_unseen_view(
         &self,
         prepared: &[Vec<Prepared>],

@@ -1,10 +1,11 @@
 //! Several people per view with the BlazePose pair: every detection the
 //! detector keeps after NMS (not only the best), each person's crop tracked
 //! from its previous frame's landmarks, new people picked up by the detector on
-//! every frame, a lost track re-detected at once, two crops that converged
-//! on one person kept once, and (for a clip held whole) people the detector
-//! first found after its first frame tracked back to where they came in. Which 2D person is which across views is the
-//! association's business (`associate`), not this module's.
+//! every frame, a lost track re-detected at once, two crops that converged on
+//! one person kept once, and (for a clip held whole) people the detector first
+//! found after its first frame tracked back to where they came in. Which 2D
+//! person is which across views is the association's business (`associate`),
+//! not this module's.
 
 use std::sync::Arc;
 
@@ -234,9 +235,7 @@ impl BlazePose {
         }
         Ok(by_view.into_iter().map(distinct_poses).collect())
     }
-}
 
-impl BlazePose {
     /// The landmark model on crops carried from a neighbouring frame (no
     /// detector): per view, the poses of the crops that found a person.
     pub async fn track_persons(
