@@ -7,7 +7,9 @@
 //! worst camera judged `off` is left out of the triangulations and the rest are
 //! judged again (while at least three cameras remain to test each other).
 
-use nalgebra::{Matrix2, Matrix2x6, Matrix4, Matrix6, Vector2, Vector3, Vector4, Vector6};
+use nalgebra::{
+    Matrix2, Matrix2x3, Matrix2x6, Matrix3, Matrix4, Matrix6, Vector2, Vector3, Vector4, Vector6,
+};
 use serde::Serialize;
 use utoipa::ToSchema;
 
@@ -32,6 +34,18 @@ pub const CHI2_SIGNIFICANT: f64 = 35.89;
 /// of the tested camera. A camera that is off fails it everywhere: the others
 /// are judged again once it is left out.
 pub const GATE_CHI2: f64 = 25.0;
+/// A track seen by more judged cameras than this gets its leave-one-out points
+/// from one Newton step off the point of all of them (`Pooled`), so a camera's
+/// test costs O(1) per track instead of a solve and the health of a rig grows with
+/// its cameras, not their square. With this many or fewer, one camera weighs too
+/// much in the pooled point for one step to be exact, and each leave-one-out
+/// point is solved anew.
+pub const EXACT_LEAVE_ONE_OUT_MAX_VIEWS: usize = 4;
+/// IRLS passes of a leave-one-out point on the pooled terms.
+const LEFT_OUT_IRLS_PASSES: usize = 5;
+/// Its passes end when an update moves the point by less than this squared
+/// Mahalanobis length (in the point's own sd: 10⁻³ sd).
+const LEFT_OUT_CONVERGED: f64 = 1e-6;
 /// IRLS passes of the pose-error fit.
 const FIT_ITERATIONS: usize = 10;
 /// Ridge on the pose-error normal equations, relative to their diagonal.
@@ -110,12 +124,27 @@ pub fn camera_health(cameras: &[Camera], frames: &[Vec<ViewKeypoints>]) -> Vec<C
 }
 
 pub(crate) fn health_of_tracks(cameras: &[Camera], tracks: &[Track]) -> Vec<CameraHealth> {
+    health_pooled_by(cameras, tracks, |track, excluded| {
+        Pooled::of(cameras, track, excluded)
+    })
+}
+
+/// The health loop with each track's pooled point (if any) from `pooled_of`.
+fn health_pooled_by(
+    cameras: &[Camera],
+    tracks: &[Track],
+    pooled_of: impl Fn(&Track, &[bool]) -> Option<Pooled>,
+) -> Vec<CameraHealth> {
     let mut excluded = vec![false; cameras.len()];
     let mut health: Vec<Option<CameraHealth>> = vec![None; cameras.len()];
     loop {
+        let pooled: Vec<Option<Pooled>> = tracks
+            .iter()
+            .map(|track| pooled_of(track, &excluded))
+            .collect();
         for camera in 0..cameras.len() {
             if !excluded[camera] {
-                health[camera] = Some(one_camera(cameras, tracks, camera, &excluded));
+                health[camera] = Some(one_camera(cameras, tracks, &pooled, camera, &excluded));
             }
         }
         let active = excluded.iter().filter(|e| !**e).count();
@@ -156,13 +185,17 @@ struct Residual {
 fn one_camera(
     cameras: &[Camera],
     tracks: &[Track],
+    pooled: &[Option<Pooled>],
     tested: usize,
     excluded: &[bool],
 ) -> CameraHealth {
     let camera = &cameras[tested];
     let residuals: Vec<Residual> = tracks
         .iter()
-        .filter_map(|track| residual_of(cameras, track, tested, excluded))
+        .zip(pooled)
+        .filter_map(|(track, pooled)| {
+            residual_of(cameras, track, pooled.as_ref(), tested, excluded)
+        })
         .collect();
     if residuals.len() < MIN_OBSERVATIONS {
         return unknown(camera.name(), residuals.len());
@@ -235,15 +268,21 @@ fn unknown(camera: &str, observations: usize) -> CameraHealth {
 fn residual_of(
     cameras: &[Camera],
     track: &Track,
+    pooled: Option<&Pooled>,
     tested: usize,
     excluded: &[bool],
 ) -> Option<Residual> {
     let sighting = track.sightings.iter().find(|s| s.camera == tested)?;
-    let others = |c: usize| c != tested && !excluded[c];
-    let (point, information) = solve_point(cameras, track, others, None, None)?;
-    if !consistent_elsewhere(cameras, track, &point, others) {
-        return None;
-    }
+    let (point, information) = match pooled.and_then(|p| p.without(tested)) {
+        Some(left_out) => left_out
+            .consistent
+            .then_some((left_out.point, left_out.information))?,
+        None => {
+            let others = |c: usize| c != tested && !excluded[c];
+            let (point, information) = solve_point(cameras, track, others, None, None)?;
+            consistent_elsewhere(cameras, track, &point, others).then_some((point, information))?
+        }
+    };
     let point_covariance = information.try_inverse()?;
     let camera = &cameras[tested];
     let (predicted, d_world, d_camera) = projection(camera, &point)?;
@@ -262,6 +301,94 @@ fn residual_of(
         from_centre: sighting.pixel - Vector2::new(intrinsics.cx, intrinsics.cy),
         sd_px: (0.5 * covariance.trace()).sqrt(),
     })
+}
+
+/// One camera's whitened term of a track at its pooled point.
+struct Term {
+    camera: usize,
+    /// `d z / d point_in_world` with `z` the sigma-whitened pixel.
+    jacobian: Matrix2x3<f64>,
+    /// Observed − predicted, in sigma.
+    whitened: Vector2<f64>,
+}
+
+/// A track's robust point from every judged camera, with each camera's term there.
+struct Pooled {
+    point: Vector3<f64>,
+    terms: Vec<Term>,
+}
+
+/// The point of a track without the tested camera.
+struct LeftOut {
+    point: Vector3<f64>,
+    information: Matrix3<f64>,
+    /// Every other camera's keypoint within `GATE_CHI2` of it.
+    consistent: bool,
+}
+
+impl Pooled {
+    /// `None` where the track has `EXACT_LEAVE_ONE_OUT_MAX_VIEWS` judged cameras
+    /// or fewer, or its point or a projection fails: then every leave-one-out
+    /// point is solved anew.
+    fn of(cameras: &[Camera], track: &Track, excluded: &[bool]) -> Option<Self> {
+        let judged = |c: usize| !excluded[c];
+        let active = track.sightings.iter().filter(|s| judged(s.camera)).count();
+        if active <= EXACT_LEAVE_ONE_OUT_MAX_VIEWS {
+            return None;
+        }
+        let (point, _) = solve_point(cameras, track, judged, None, None)?;
+        let terms = track
+            .sightings
+            .iter()
+            .filter(|s| judged(s.camera))
+            .map(|s| {
+                let (pixel, d_world, _) = projection(&cameras[s.camera], &point)?;
+                let whitening = Matrix2::from_diagonal(&s.sigma.map(|v| 1.0 / v));
+                Some(Term {
+                    camera: s.camera,
+                    jacobian: whitening * d_world,
+                    whitened: whitening * (s.pixel - pixel),
+                })
+            })
+            .collect::<Option<Vec<_>>>()?;
+        Some(Self { point, terms })
+    }
+
+    /// The Student-t IRLS point of the other cameras on their terms linearized
+    /// at the pooled point (`None` where `tested` is not among the terms or the
+    /// rest do not fix a point): no projection, so O(1) per camera and track.
+    fn without(&self, tested: usize) -> Option<LeftOut> {
+        self.terms.iter().find(|t| t.camera == tested)?;
+        let others = || self.terms.iter().filter(|t| t.camera != tested);
+        let mut step = Vector3::zeros();
+        let mut information = Matrix3::zeros();
+        for _ in 0..LEFT_OUT_IRLS_PASSES {
+            information = Matrix3::zeros();
+            let mut gradient = Vector3::zeros();
+            for term in others() {
+                let z = term.whitened - term.jacobian * step;
+                let weight = robust_weight(z.norm_squared());
+                information += weight * term.jacobian.transpose() * term.jacobian;
+                gradient += weight * term.jacobian.transpose() * z;
+            }
+            let update = information.cholesky()?.solve(&gradient);
+            step += update;
+            if update.dot(&(information * update)) <= LEFT_OUT_CONVERGED {
+                break;
+            }
+        }
+        let point = self.point + step;
+        if !point.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        let consistent =
+            others().all(|t| (t.whitened - t.jacobian * step).norm_squared() <= GATE_CHI2);
+        Some(LeftOut {
+            point,
+            information,
+            consistent,
+        })
+    }
 }
 
 /// Whether every keypoint of the cameras `used` lies within `GATE_CHI2` of the
@@ -455,6 +582,92 @@ mod tests {
             "{:?}",
             health[0]
         );
+    }
+
+    /// The health of every camera with each leave-one-out point solved anew.
+    fn exact_health(cameras: &[Camera], tracks: &[Track]) -> Vec<CameraHealth> {
+        health_pooled_by(cameras, tracks, |_, _| None)
+    }
+
+    #[test]
+    fn one_newton_step_off_the_pooled_point_is_the_leave_one_out_point() {
+        let truth = ring(8);
+        let frames = observe(&truth, &motion(30, 17), 3.0, 0.0, &mut Rng(21));
+        let mut believed = truth.clone();
+        believed[5] = bumped(&truth[5], Vector3::x(), 1.5, Vector3::new(0.0, 40.0, 0.0));
+        let tracks = tracks_of(&frames);
+        let excluded = vec![false; 8];
+        let mut in_sd = Vec::new();
+        for track in &tracks {
+            let pooled = Pooled::of(&believed, track, &excluded).expect("8 cameras: pooled");
+            for tested in [0, 5] {
+                let others = |c: usize| c != tested;
+                let (start, _) =
+                    solve_point(&believed, track, others, None, None).expect("solvable");
+                // Run on to convergence (the solve stops after a few iterations).
+                let (exact, information) =
+                    solve_point(&believed, track, others, Some(start), None).expect("solvable");
+                let left_out = pooled.without(tested).expect("7 cameras fix the point");
+                // Apart by a small fraction of the point's own sd along its worst
+                // axis: the exact IRLS renews the weights at its own point.
+                let sd = information
+                    .try_inverse()
+                    .expect("invertible")
+                    .symmetric_eigenvalues()
+                    .max()
+                    .sqrt();
+                in_sd.push((left_out.point - exact).norm() / sd);
+            }
+        }
+        assert_eq!(in_sd.len(), 2 * tracks.len());
+        in_sd.sort_by(f64::total_cmp);
+        let median = in_sd[in_sd.len() / 2];
+        let p95 = in_sd[in_sd.len() * 95 / 100];
+        // A few tracks (about 1 %) have two optima of the Student-t likelihood, and
+        // the two starts may reach different ones.
+        assert!(median < 0.05 && p95 < 0.5, "median {median}, p95 {p95} sd");
+    }
+
+    #[test]
+    fn the_pooled_health_of_a_large_rig_is_the_exact_one() {
+        let truth = ring(8);
+        let frames = observe(&truth, &motion(40, 17), 3.0, 0.03, &mut Rng(9));
+        let mut believed = truth.clone();
+        believed[3] = bumped(
+            &truth[3],
+            Vector3::new(0.2, 1.0, 0.0),
+            1.0,
+            Vector3::new(30.0, 0.0, 0.0),
+        );
+        let tracks = tracks_of(&frames);
+        let pooled = health_of_tracks(&believed, &tracks);
+        let exact = exact_health(&believed, &tracks);
+        let mut expected = vec![Verdict::Ok; 8];
+        expected[3] = Verdict::Off;
+        assert_eq!(verdicts(&pooled), expected, "{pooled:#?}");
+        assert_eq!(verdicts(&exact), expected, "{exact:#?}");
+        for (p, e) in pooled.iter().zip(&exact) {
+            // A healthy camera's ratio is noise (about 0.1 here): alike within
+            // 0.03 sigma; the bumped one's within 5 %.
+            let close = (p.ratio - e.ratio).abs() <= 0.03 + 0.05 * e.ratio;
+            assert!(
+                close,
+                "{} pooled {:.3} exact {:.3}",
+                p.camera, p.ratio, e.ratio
+            );
+            let kept_apart = p.observations.abs_diff(e.observations);
+            assert!(kept_apart * 100 <= e.observations, "{p:?} vs {e:?}");
+        }
+    }
+
+    #[test]
+    fn a_rig_of_four_solves_every_leave_one_out_point_anew() {
+        let cameras = ring(4);
+        let frames = observe(&cameras, &motion(3, 17), 3.0, 0.0, &mut Rng(2));
+        let excluded = vec![false; 4];
+        assert!(tracks_of(&frames)
+            .iter()
+            .all(|t| Pooled::of(&cameras, t, &excluded).is_none()));
     }
 
     #[test]
