@@ -33,7 +33,7 @@ use utoipa::ToSchema;
 use super::health::{health_of_tracks, pose_jacobian, CameraHealth};
 use super::{
     frames_with_tracks, projection, robust_cost, robust_weight, solve_point, spans_a_line,
-    tracks_of, RigFitError, Sighting, Track, MIN_FRAMES, MIN_OBSERVATIONS,
+    tracks_of, RigFitError, Sighting, Track, MIN_FRAMES, MIN_OBSERVATIONS, STUDENT_DOF,
 };
 use crate::camera::Camera;
 use crate::triangulate::mle::ViewKeypoints;
@@ -301,7 +301,7 @@ fn adjusted_rig(
 
 /// Standard deviations of the `moving` cameras' poses at `cameras`: the robust
 /// (sandwich) covariance `A⁻¹ B A⁻¹` of the Student-t M-estimate, with `A` the
-/// projected (points eliminated) information at the current IRLS weights and `B`
+/// Hessian of its cost with every point profiled out (`TrackBlocks`) and `B`
 /// the spread of the tracks' scores, so residuals wider or heavier-tailed than
 /// their sigma widen it and the down-weighting of good keypoints is paid for.
 fn pose_precision(
@@ -321,20 +321,23 @@ fn pose_precision(
         moving,
         focal,
     )?;
-    let (Some(jacobian), Some(residuals)) = (problem.jacobian(), problem.residuals()) else {
-        return Ok(precision);
-    };
-    let Some(inverse) = (jacobian.transpose() * &jacobian).try_inverse() else {
-        return Ok(precision);
-    };
-    let mut scores = DMatrix::zeros(inverse.nrows(), inverse.ncols());
-    let mut row = 0;
-    for track in tracks {
-        let rows = 2 * track.sightings.len();
-        let score = jacobian.rows(row, rows).transpose() * residuals.rows(row, rows);
+    let columns = problem.params.len();
+    let mut hessian = DMatrix::zeros(columns, columns);
+    let mut scores = DMatrix::zeros(columns, columns);
+    for i in 0..tracks.len() {
+        let Some(blocks) = problem.track_blocks(i) else {
+            return Ok(precision);
+        };
+        let Some((track_hessian, score)) = blocks.and_then(|b| b.profiled_hessian_and_score())
+        else {
+            continue;
+        };
+        hessian += track_hessian;
         scores += &score * score.transpose();
-        row += rows;
     }
+    let Some(inverse) = hessian.try_inverse() else {
+        return Ok(precision);
+    };
     let covariance = &inverse * scores * &inverse;
     let largest_sd = |start: usize| {
         let block = covariance.view((start, start), (3, 3));
@@ -691,58 +694,121 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Projected<'_> {
         if !self.valid {
             return None;
         }
-        let columns = self.params.len();
-        let mut jacobian = DMatrix::zeros(self.rows, columns);
+        let mut jacobian = DMatrix::zeros(self.rows, self.params.len());
         let mut row = 0;
         for (i, track) in self.tracks.iter().enumerate() {
-            let count = track.sightings.len();
-            let Some(point) = self.points[i] else {
-                row += 2 * count;
-                continue;
-            };
-            let mut d_point = DMatrix::zeros(2 * count, 3);
-            for (k, s) in track.sightings.iter().enumerate() {
-                if !(self.weights[i][k] > 0.0) {
-                    continue;
-                }
-                let camera = &self.current[s.camera];
-                let (pixel, d_world, d_camera) = projection(camera, &point)?;
-                let scale = Matrix2::from_diagonal(&self.scale_of(i, k));
-                // residual = observed − predicted: derivatives are negated.
-                d_point
-                    .view_mut((2 * k, 0), (2, 3))
-                    .copy_from(&(-(scale * d_world)));
-                if let Some(slot) = self.slot[s.camera] {
-                    let start = slot * self.per_camera;
-                    let pose = pose_jacobian(&d_camera, &camera.point_in_camera(&point));
-                    jacobian
-                        .view_mut((row + 2 * k, start), (2, POSE_PARAMETERS))
-                        .copy_from(&(-(scale * pose)));
-                    if self.per_camera > POSE_PARAMETERS {
-                        let intrinsics = camera.intrinsics();
-                        let d_focal =
-                            -(scale * (pixel - Vector2::new(intrinsics.cx, intrinsics.cy)));
-                        jacobian
-                            .view_mut((row + 2 * k, start + POSE_PARAMETERS), (2, 1))
-                            .copy_from(&d_focal);
-                    }
-                }
-            }
-            let normal: Matrix3<f64> = (d_point.transpose() * &d_point)
-                .fixed_view::<3, 3>(0, 0)
-                .into();
-            if let Some(inverse) = normal.try_inverse() {
-                let block = jacobian.rows(row, 2 * count).clone_owned();
-                let projected_out = &d_point
-                    * (DMatrix::from_column_slice(3, 3, inverse.as_slice())
-                        * (d_point.transpose() * &block));
+            let rows = 2 * track.sightings.len();
+            if let Some(blocks) = self.track_blocks(i)? {
                 jacobian
-                    .rows_mut(row, 2 * count)
-                    .copy_from(&(block - projected_out));
+                    .rows_mut(row, rows)
+                    .copy_from(&blocks.points_projected_out());
             }
-            row += 2 * count;
+            row += rows;
         }
         Some(jacobian)
+    }
+}
+
+/// One track's rows of the weighted problem, before its point is projected out.
+struct TrackBlocks {
+    /// `d residual / d camera parameters` (2 rows per sighting).
+    cameras: DMatrix<f64>,
+    /// `d residual / d point`.
+    point: DMatrix<f64>,
+    /// The weighted residuals.
+    residuals: DVector<f64>,
+}
+
+impl TrackBlocks {
+    /// The camera rows with the point's least-squares response taken out
+    /// (`J_θ − J_X (J_Xᵀ J_X)⁻¹ J_Xᵀ J_θ`); as they are where the point is unfixed.
+    fn points_projected_out(&self) -> DMatrix<f64> {
+        let normal = self.point.transpose() * &self.point;
+        match normal.try_inverse() {
+            Some(inverse) => {
+                &self.cameras - &self.point * (inverse * (self.point.transpose() * &self.cameras))
+            }
+            None => self.cameras.clone(),
+        }
+    }
+
+    /// The track's share of the Hessian of the Student-t cost over the camera
+    /// parameters with the point profiled out, and of the score, or `None`
+    /// where the point's own Hessian is not positive definite. Per sighting the
+    /// metric is `I − 2/(ν+2) r rᵀ` on the weighted rows (`w I − 2w²/(ν+2) z zᵀ`
+    /// on the whitened ones), a rank-one downdate of `JᵀJ`: the IRLS information
+    /// `Σ w JᵀJ` alone leaves out how the weights fall with the residual, and
+    /// overstates the information by about 1.8× on Gaussian keypoints (ν = 1).
+    fn profiled_hessian_and_score(&self) -> Option<(DMatrix<f64>, DVector<f64>)> {
+        let curvature = 2.0 / (STUDENT_DOF + 2.0);
+        let mut h_cameras = self.cameras.transpose() * &self.cameras;
+        let mut h_cross = self.cameras.transpose() * &self.point;
+        let mut h_point = self.point.transpose() * &self.point;
+        for k in 0..self.residuals.len() / 2 {
+            let r = self.residuals.rows(2 * k, 2);
+            let along_cameras = self.cameras.rows(2 * k, 2).transpose() * r;
+            let along_point = self.point.rows(2 * k, 2).transpose() * r;
+            h_cameras -= curvature * &along_cameras * along_cameras.transpose();
+            h_cross -= curvature * &along_cameras * along_point.transpose();
+            h_point -= curvature * &along_point * along_point.transpose();
+        }
+        let point_inverse = h_point.clone().cholesky()?.inverse();
+        let response = &h_cross * &point_inverse;
+        let hessian = h_cameras - &response * h_cross.transpose();
+        let score = self.cameras.transpose() * &self.residuals
+            - response * (self.point.transpose() * &self.residuals);
+        Some((hessian, score))
+    }
+}
+
+impl Projected<'_> {
+    /// Track `i`'s rows (`Some(None)` without a point; `None` where a camera
+    /// cannot project it).
+    fn track_blocks(&self, i: usize) -> Option<Option<TrackBlocks>> {
+        let track = &self.tracks[i];
+        let Some(point) = self.points[i] else {
+            return Some(None);
+        };
+        let count = track.sightings.len();
+        let mut blocks = TrackBlocks {
+            cameras: DMatrix::zeros(2 * count, self.params.len()),
+            point: DMatrix::zeros(2 * count, 3),
+            residuals: DVector::zeros(2 * count),
+        };
+        for (k, s) in track.sightings.iter().enumerate() {
+            if !(self.weights[i][k] > 0.0) {
+                continue;
+            }
+            let camera = &self.current[s.camera];
+            let (pixel, d_world, d_camera) = projection(camera, &point)?;
+            let scale = Matrix2::from_diagonal(&self.scale_of(i, k));
+            blocks
+                .residuals
+                .rows_mut(2 * k, 2)
+                .copy_from(&(s.pixel - pixel).component_mul(&self.scale_of(i, k)));
+            // residual = observed − predicted: derivatives are negated.
+            blocks
+                .point
+                .view_mut((2 * k, 0), (2, 3))
+                .copy_from(&(-(scale * d_world)));
+            if let Some(slot) = self.slot[s.camera] {
+                let start = slot * self.per_camera;
+                let pose = pose_jacobian(&d_camera, &camera.point_in_camera(&point));
+                blocks
+                    .cameras
+                    .view_mut((2 * k, start), (2, POSE_PARAMETERS))
+                    .copy_from(&(-(scale * pose)));
+                if self.per_camera > POSE_PARAMETERS {
+                    let intrinsics = camera.intrinsics();
+                    let d_focal = -(scale * (pixel - Vector2::new(intrinsics.cx, intrinsics.cy)));
+                    blocks
+                        .cameras
+                        .view_mut((2 * k, start + POSE_PARAMETERS), (2, 1))
+                        .copy_from(&d_focal);
+                }
+            }
+        }
+        Some(Some(blocks))
     }
 }
 
@@ -978,6 +1044,35 @@ mod tests {
         let (quiet, loud) = (sd(&frames), sd(&noisy));
         // Twice the pixel noise, twice the sd (the information scales with 1/σ²).
         assert!((loud / quiet - 2.0).abs() < 0.2, "{quiet} vs {loud}");
+    }
+
+    #[test]
+    fn the_stated_sd_is_the_spread_of_the_estimate_over_noise_draws() {
+        let truth = ring(4);
+        let options = RefineOptions {
+            free: FreeCameras::Named(vec!["cam02".into()]),
+            focal: false,
+        };
+        // Per draw, the squared error over the squared sd of the least determined
+        // axis: its mean is between 1 (one axis holds all the spread) and 3
+        // (isotropic) when the sd is honest. The IRLS information as the bread of
+        // the sandwich overstated the information about 1.8 times (sd too small
+        // by that): the mean was then 3.4 times as large.
+        let draws = 12;
+        let (mut rotation, mut position) = (0.0, 0.0);
+        for draw in 0..draws {
+            let frames = observe(&truth, &motion(30, 17), 3.0, 0.0, &mut Rng(100 + draw));
+            let result = refine_rig(&truth, &frames, &options).expect("refined");
+            let change = &result.changes[2];
+            let rotation_sd = change.rotation_sd_deg.expect("stated");
+            let position_sd = change.position_sd.expect("stated");
+            let error = (result.cameras[2].centre_in_world() - truth[2].centre_in_world()).norm();
+            rotation += (angle_between(&result.cameras[2], &truth[2]) / rotation_sd).powi(2);
+            position += (error / position_sd).powi(2);
+        }
+        let (rotation, position) = (rotation / draws as f64, position / draws as f64);
+        assert!((0.4..=3.0).contains(&rotation), "rotation {rotation}");
+        assert!((0.4..=3.0).contains(&position), "position {position}");
     }
 
     #[test]
