@@ -880,26 +880,48 @@ impl<'a> Associator<'a> {
 /// actor the camera cannot see) is that much larger or smaller. Without enough
 /// pairs there is no test.
 fn same_scale(person: &Prepared, projected: &[Option<Option<Vector2<f64>>>]) -> bool {
-    let points: Vec<(Vector2<f64>, Vector2<f64>)> = person
-        .undistorted
-        .iter()
-        .zip(projected)
-        .filter_map(|(observed, projected)| Some(((*observed)?, (*projected)??)))
-        .collect();
+    // On the stack for skeletons up to STACK_JOINTS joints, as `projected_cost`.
+    let zero = (Vector2::zeros(), Vector2::zeros());
+    let mut points_on_stack = [zero; STACK_JOINTS];
+    let mut points_on_heap = Vec::new();
+    let points: &mut [(Vector2<f64>, Vector2<f64>)] = if projected.len() <= STACK_JOINTS {
+        &mut points_on_stack[..]
+    } else {
+        points_on_heap.resize(projected.len(), zero);
+        &mut points_on_heap
+    };
+    let mut count = 0;
+    for (observed, projected) in person.undistorted.iter().zip(projected) {
+        if let (Some(observed), Some(Some(projected))) = (observed, projected) {
+            points[count] = (*observed, *projected);
+            count += 1;
+        }
+    }
+    let points = &points[..count];
+    let mut ratios_on_stack = [0.0; STACK_SCALE_PAIRS];
+    let mut ratios_on_heap = Vec::new();
+    let pairs = count * count.saturating_sub(1) / 2;
+    let ratios: &mut [f64] = if pairs <= STACK_SCALE_PAIRS {
+        &mut ratios_on_stack[..]
+    } else {
+        ratios_on_heap.resize(pairs, 0.0);
+        &mut ratios_on_heap
+    };
     let shortest = MIN_SCALE_PAIR_FRACTION * person.size;
-    let mut ratios: Vec<f64> = Vec::new();
+    let mut kept = 0;
     for (i, (oi, pi)) in points.iter().enumerate() {
         for (oj, pj) in &points[i + 1..] {
             let expected = (pi - pj).norm();
             if expected >= shortest {
-                ratios.push((oi - oj).norm() / expected);
+                ratios[kept] = (oi - oj).norm() / expected;
+                kept += 1;
             }
         }
     }
-    if ratios.len() < MIN_SCALE_PAIRS {
+    if kept < MIN_SCALE_PAIRS {
         return true;
     }
-    median(&mut ratios).is_none_or(|r| r.ln().abs() <= MAX_SCALE_RATIO.ln())
+    median(&mut ratios[..kept]).is_none_or(|r| r.ln().abs() <= MAX_SCALE_RATIO.ln())
 }
 
 /// Largest ratio of a member's size to the hypothesis' projected size (either
@@ -915,6 +937,8 @@ const MIN_SCALE_PAIR_FRACTION: f64 = 0.2;
 const MIN_SCALE_TEST_VIEWS: usize = 3;
 /// Fewest joint pairs a scale test needs.
 const MIN_SCALE_PAIRS: usize = 6;
+/// Joint pairs of a scale test held on the stack (all pairs of 23 joints).
+const STACK_SCALE_PAIRS: usize = 253;
 
 /// Whether a person's keypoint mean is near where a 3D mean projects.
 fn centroid_near(expected: &Vector2<f64>, person: &Prepared) -> bool {
