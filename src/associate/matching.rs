@@ -842,14 +842,8 @@ impl<'a> Associator<'a> {
         projected: &[Option<Option<Vector2<f64>>>],
     ) -> Option<f64> {
         // On the stack for skeletons up to STACK_JOINTS joints (every one in use).
-        let mut on_stack = [0.0; STACK_JOINTS];
-        let mut on_heap = Vec::new();
-        let buffer: &mut [f64] = if projected.len() <= STACK_JOINTS {
-            &mut on_stack[..projected.len()]
-        } else {
-            on_heap.resize(projected.len(), 0.0);
-            &mut on_heap
-        };
+        let (mut on_stack, mut on_heap) = ([0.0; STACK_JOINTS], Vec::new());
+        let buffer = scratch(&mut on_stack, &mut on_heap, projected.len(), 0.0);
         let mut count = 0;
         for (pixel, observed) in projected.iter().zip(&person.undistorted) {
             let (Some(pixel), Some(observed)) = (pixel, observed) else {
@@ -882,14 +876,13 @@ impl<'a> Associator<'a> {
 fn same_scale(person: &Prepared, projected: &[Option<Option<Vector2<f64>>>]) -> bool {
     // On the stack for skeletons up to STACK_JOINTS joints, as `projected_cost`.
     let zero = (Vector2::zeros(), Vector2::zeros());
-    let mut points_on_stack = [zero; STACK_JOINTS];
-    let mut points_on_heap = Vec::new();
-    let points: &mut [(Vector2<f64>, Vector2<f64>)] = if projected.len() <= STACK_JOINTS {
-        &mut points_on_stack[..]
-    } else {
-        points_on_heap.resize(projected.len(), zero);
-        &mut points_on_heap
-    };
+    let (mut points_on_stack, mut points_on_heap) = ([zero; STACK_JOINTS], Vec::new());
+    let points = scratch(
+        &mut points_on_stack,
+        &mut points_on_heap,
+        projected.len(),
+        zero,
+    );
     let mut count = 0;
     for (observed, projected) in person.undistorted.iter().zip(projected) {
         if let (Some(observed), Some(Some(projected))) = (observed, projected) {
@@ -898,15 +891,9 @@ fn same_scale(person: &Prepared, projected: &[Option<Option<Vector2<f64>>>]) -> 
         }
     }
     let points = &points[..count];
-    let mut ratios_on_stack = [0.0; STACK_SCALE_PAIRS];
-    let mut ratios_on_heap = Vec::new();
     let pairs = count * count.saturating_sub(1) / 2;
-    let ratios: &mut [f64] = if pairs <= STACK_SCALE_PAIRS {
-        &mut ratios_on_stack[..]
-    } else {
-        ratios_on_heap.resize(pairs, 0.0);
-        &mut ratios_on_heap
-    };
+    let (mut ratios_on_stack, mut ratios_on_heap) = ([0.0; STACK_SCALE_PAIRS], Vec::new());
+    let ratios = scratch(&mut ratios_on_stack, &mut ratios_on_heap, pairs, 0.0);
     let shortest = MIN_SCALE_PAIR_FRACTION * person.size;
     let mut kept = 0;
     for (i, (oi, pi)) in points.iter().enumerate() {
@@ -1009,6 +996,22 @@ fn sort_small(values: &mut [f64]) {
 
 /// Joints whose member errors fit in a stack buffer (more: one allocation).
 const STACK_JOINTS: usize = 64;
+
+/// `len` values of scratch space: the front of `on_stack` when it is long enough,
+/// else `on_heap` grown to `len` (filled with `fill`).
+fn scratch<'a, T: Copy>(
+    on_stack: &'a mut [T],
+    on_heap: &'a mut Vec<T>,
+    len: usize,
+    fill: T,
+) -> &'a mut [T] {
+    if len <= on_stack.len() {
+        &mut on_stack[..len]
+    } else {
+        on_heap.resize(len, fill);
+        on_heap
+    }
+}
 
 #[cfg(test)]
 mod tests {

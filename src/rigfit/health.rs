@@ -35,11 +35,11 @@ pub const CHI2_SIGNIFICANT: f64 = 35.89;
 /// are judged again once it is left out.
 pub const GATE_CHI2: f64 = 25.0;
 /// A track seen by more judged cameras than this gets its leave-one-out points
-/// from one Newton step off the point of all of them (`Pooled`), so a camera's
-/// test costs O(1) per track instead of a solve and the health of a rig grows with
-/// its cameras, not their square. With this many or fewer, one camera weighs too
-/// much in the pooled point for one step to be exact, and each leave-one-out
-/// point is solved anew.
+/// from the point of all of them (`Pooled`: an IRLS on the other cameras' terms
+/// linearized there), so a camera's test costs no projection per track and the
+/// health of a rig grows with its cameras, not their square. With this many or
+/// fewer, one camera weighs too much in the pooled point for the linearization
+/// to hold, and each leave-one-out point is solved anew.
 pub const EXACT_LEAVE_ONE_OUT_MAX_VIEWS: usize = 4;
 /// IRLS passes of a leave-one-out point on the pooled terms.
 const LEFT_OUT_IRLS_PASSES: usize = 5;
@@ -358,7 +358,9 @@ impl Pooled {
     /// at the pooled point (`None` where `tested` is not among the terms or the
     /// rest do not fix a point): no projection, so O(1) per camera and track.
     fn without(&self, tested: usize) -> Option<LeftOut> {
-        self.terms.iter().find(|t| t.camera == tested)?;
+        if !self.terms.iter().any(|t| t.camera == tested) {
+            return None;
+        }
         let others = || self.terms.iter().filter(|t| t.camera != tested);
         let mut step = Vector3::zeros();
         let mut information = Matrix3::zeros();
@@ -590,7 +592,7 @@ mod tests {
     }
 
     #[test]
-    fn one_newton_step_off_the_pooled_point_is_the_leave_one_out_point() {
+    fn the_linearized_irls_off_the_pooled_point_is_the_leave_one_out_point() {
         let truth = ring(8);
         let frames = observe(&truth, &motion(30, 17), 3.0, 0.0, &mut Rng(21));
         let mut believed = truth.clone();

@@ -721,7 +721,8 @@ struct TrackBlocks {
 
 impl TrackBlocks {
     /// The camera rows with the point's least-squares response taken out
-    /// (`J_θ − J_X (J_Xᵀ J_X)⁻¹ J_Xᵀ J_θ`); as they are where the point is unfixed.
+    /// (`J_θ − J_X (J_Xᵀ J_X)⁻¹ J_Xᵀ J_θ`); unchanged where the sightings do not
+    /// fix the point.
     fn points_projected_out(&self) -> DMatrix<f64> {
         let normal = self.point.transpose() * &self.point;
         match normal.try_inverse() {
@@ -752,7 +753,7 @@ impl TrackBlocks {
             h_cross -= curvature * &along_cameras * along_point.transpose();
             h_point -= curvature * &along_point * along_point.transpose();
         }
-        let point_inverse = h_point.clone().cholesky()?.inverse();
+        let point_inverse = h_point.cholesky()?.inverse();
         let response = &h_cross * &point_inverse;
         let hessian = h_cameras - &response * h_cross.transpose();
         let score = self.cameras.transpose() * &self.residuals
@@ -781,11 +782,12 @@ impl Projected<'_> {
             }
             let camera = &self.current[s.camera];
             let (pixel, d_world, d_camera) = projection(camera, &point)?;
-            let scale = Matrix2::from_diagonal(&self.scale_of(i, k));
+            let scale_per_axis = self.scale_of(i, k);
+            let scale = Matrix2::from_diagonal(&scale_per_axis);
             blocks
                 .residuals
                 .rows_mut(2 * k, 2)
-                .copy_from(&(s.pixel - pixel).component_mul(&self.scale_of(i, k)));
+                .copy_from(&(s.pixel - pixel).component_mul(&scale_per_axis));
             // residual = observed − predicted: derivatives are negated.
             blocks
                 .point
@@ -1057,7 +1059,7 @@ mod tests {
         // axis: its mean is between 1 (one axis holds all the spread) and 3
         // (isotropic) when the sd is honest. The IRLS information as the bread of
         // the sandwich overstated the information about 1.8 times (sd too small
-        // by that): the mean was then 3.4 times as large.
+        // by that): the mean of rotation was then 6.9 here, against 2.3 now.
         let draws = 12;
         let (mut rotation, mut position) = (0.0, 0.0);
         for draw in 0..draws {
